@@ -1,0 +1,1 @@
+"""Back end: Doppler-only trajectory estimation on a GTSAM factor graph."""

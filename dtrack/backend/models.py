@@ -1,0 +1,205 @@
+r"""Measurement and motion models of the back end, shared by the factors,
+the estimators and the Cramer-Rao bound.
+
+State grid
+----------
+The target state (position ``p``, velocity ``v``; 2-D at a known altitude or
+3-D) is estimated on a uniform grid of instants ``t_k = t_0 + k dt``.  The
+grid is aligned with the measurement instants and extends half a window
+before the first and after the last, so every window's ends have states.
+
+Measurement model (what a CAF window measures)
+----------------------------------------------
+A Doppler stamped at ``t`` with window ``T`` is the mean over the window,
+the chord of the bistatic path length between the window's ends:
+
+.. math::
+
+    h = -\frac{R(q_{end}) - R(q_{start})}{\lambda T}, \qquad
+    q_{start} = p_a + \delta_a v_a, \quad q_{end} = p_b + \delta_b v_b
+
+where ``a``, ``b`` are the grid states nearest ``t - T/2`` and ``t + T/2`` and
+``delta`` the (usually zero) offsets from them, bridged at constant velocity.
+With ``T = 0`` the model is the instantaneous Doppler at the state nearest
+``t`` (for front ends that report instantaneous Dopplers).
+
+Motion model
+------------
+Constant velocity driven by white-noise acceleration of spectral density
+``q`` (m^2/s^3) per axis: between consecutive states
+
+.. math::
+
+    p_{k+1} = p_k + dt\, v_k + w_p, \quad v_{k+1} = v_k + w_v, \quad
+    \mathrm{cov}(w) = \begin{bmatrix} dt^3/3 & dt^2/2 \\ dt^2/2 & dt \end{bmatrix} \otimes q I
+
+the model of ``gtsam.WnoaMotionFactorPoint2/3``.  A small ``q`` approaches
+the seed's exact ``p_{k+1} = p_k + v_k dt``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dtrack import geometry
+
+
+@dataclass(frozen=True)
+class StateGrid:
+    """Uniform instants of the state variables.
+
+    Attributes
+    ----------
+    t0_s : float
+        Time of state 0, s.
+    step_s : float
+        Spacing, s.
+    n : int
+        Number of states.
+    """
+
+    t0_s: float
+    step_s: float
+    n: int
+
+    @property
+    def t_s(self) -> np.ndarray:
+        return self.t0_s + self.step_s * np.arange(self.n)
+
+    def nearest(self, t_s) -> np.ndarray:
+        """Index of the state nearest each time (clipped to the grid)."""
+        k = np.rint((np.asarray(t_s, dtype=float) - self.t0_s) / self.step_s).astype(int)
+        return np.clip(k, 0, self.n - 1)
+
+
+def infer_step_s(t_s) -> float:
+    """The measurement spacing: the most common positive difference of times, s."""
+    t = np.unique(np.round(np.asarray(t_s, dtype=float), 9))
+    if len(t) < 2:
+        raise ValueError("need at least two distinct measurement instants")
+    d = np.diff(t)
+    # Round to microseconds so jittery stamps still share one step.
+    values, counts = np.unique(np.round(d, 6), return_counts=True)
+    return float(values[np.argmax(counts)])
+
+
+def make_state_grid(t_s, window_s: float, step_s: float | None = None) -> StateGrid:
+    """A state grid covering every measurement window.
+
+    Parameters
+    ----------
+    t_s : array_like
+        Measurement instants (window centres), s.
+    window_s : float
+        Integration window, s (0 for instantaneous Dopplers).
+    step_s : float, optional
+        State spacing; the measurement spacing by default.
+
+    Returns
+    -------
+    StateGrid
+        Aligned so the first measurement instant is a state; half a window of
+        states before the first and after the last instant.
+    """
+    t = np.asarray(t_s, dtype=float)
+    step = infer_step_s(t) if step_s is None else float(step_s)
+    pad = int(np.ceil(window_s / 2 / step - 1e-9))
+    first = float(t.min())
+    n_core = int(np.rint((t.max() - first) / step)) + 1
+    return StateGrid(first - pad * step, step, n_core + 2 * pad)
+
+
+@dataclass
+class WindowLayout:
+    """Where each measurement's window ends fall on the state grid.
+
+    Attributes
+    ----------
+    start_index, end_index : ndarray of int, shape (m,)
+        State nearest each window's start and end.
+    start_offset_s, end_offset_s : ndarray, shape (m,)
+        Window end minus that state's time, s (zero when on the grid).
+    window_s : float
+    """
+
+    start_index: np.ndarray
+    end_index: np.ndarray
+    start_offset_s: np.ndarray
+    end_offset_s: np.ndarray
+    window_s: float
+
+
+def layout_windows(grid: StateGrid, t_s, window_s: float) -> WindowLayout:
+    """Map measurement instants onto the grid (see :class:`WindowLayout`)."""
+    t = np.asarray(t_s, dtype=float)
+    start, end = t - window_s / 2, t + window_s / 2
+    a, b = grid.nearest(start), grid.nearest(end)
+    off_a = start - (grid.t0_s + grid.step_s * a)
+    off_b = end - (grid.t0_s + grid.step_s * b)
+    # Offsets below a microsecond are rounding of the stamps, not bridging.
+    off_a[np.abs(off_a) < 1e-6] = 0.0
+    off_b[np.abs(off_b) < 1e-6] = 0.0
+    return WindowLayout(a, b, off_a, off_b, float(window_s))
+
+
+def predict_doppler(p_start, v_start, p_end, v_end, offset_start_s, offset_end_s,
+                    illuminator_m, receiver_m, wavelength_m, window_s):
+    """Predicted measurement and its Jacobians (the model of the module doc).
+
+    Parameters
+    ----------
+    p_start, v_start, p_end, v_end : array_like, shape (..., 3)
+        States at the grid instants nearest the window's start and end.
+    offset_start_s, offset_end_s : array_like, shape (...)
+        Window end minus its state's time, s.
+    illuminator_m, receiver_m : array_like, shape (..., 3)
+    wavelength_m : array_like, shape (...)
+    window_s : float
+        0 selects the instantaneous Doppler of the start state (then the start
+        and end states are the same state).
+
+    Returns
+    -------
+    doppler_hz : ndarray, shape (...)
+    jacobians : tuple of four ndarrays, shape (..., 3)
+        d h / d p_start, d h / d v_start, d h / d p_end, d h / d v_end, in
+        Hz per m and Hz per (m/s).  For ``window_s == 0`` the end Jacobians
+        are zero.
+    """
+    if window_s == 0:
+        f, jp, jv = geometry.bistatic_doppler_jacobians(p_start, v_start, illuminator_m,
+                                                        receiver_m, wavelength_m)
+        zero = np.zeros_like(jp)
+        return f, (jp, jv, zero, zero)
+    da = np.asarray(offset_start_s, dtype=float)[..., None]
+    db = np.asarray(offset_end_s, dtype=float)[..., None]
+    q_start = np.asarray(p_start, dtype=float) + da * np.asarray(v_start, dtype=float)
+    q_end = np.asarray(p_end, dtype=float) + db * np.asarray(v_end, dtype=float)
+    f, j_start, j_end = geometry.window_mean_doppler_jacobians(q_start, q_end, illuminator_m,
+                                                               receiver_m, wavelength_m, window_s)
+    return f, (j_start, da * j_start, j_end, db * j_end)
+
+
+@dataclass(frozen=True)
+class ConstantVelocity:
+    """White-noise-acceleration constant-velocity motion (see module doc).
+
+    Attributes
+    ----------
+    accel_psd_m2ps3 : float
+        Spectral density ``q`` of the acceleration noise per axis, m^2/s^3.
+    """
+
+    accel_psd_m2ps3: float = 1.0
+
+    def transition(self, dt_s: float, dim: int) -> np.ndarray:
+        """State transition over ``dt_s`` for state ``[p; v]`` of size 2 dim."""
+        eye = np.eye(dim)
+        return np.block([[eye, dt_s * eye], [np.zeros((dim, dim)), eye]])
+
+    def process_covariance(self, dt_s: float, dim: int) -> np.ndarray:
+        """Covariance of ``[w_p; w_v]`` over ``dt_s``."""
+        base = np.array([[dt_s**3 / 3, dt_s**2 / 2], [dt_s**2 / 2, dt_s]])
+        return np.kron(base, self.accel_psd_m2ps3 * np.eye(dim))

@@ -1,0 +1,20 @@
+"""Readers and writers of the file contract (``shared/capture-format.md``)."""
+
+from dtrack.io.site import Illuminator, Origin, Receiver, Site, parse_site, read_site, write_site
+from dtrack.io.tables import (
+    DopplerMeasurements,
+    Track,
+    Truth,
+    read_dopplers,
+    read_track,
+    read_truth,
+    write_dopplers,
+    write_track,
+    write_truth,
+)
+
+__all__ = [
+    "Illuminator", "Origin", "Receiver", "Site", "parse_site", "read_site", "write_site",
+    "DopplerMeasurements", "Track", "Truth", "read_dopplers", "read_track", "read_truth",
+    "write_dopplers", "write_track", "write_truth",
+]

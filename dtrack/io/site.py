@@ -1,0 +1,266 @@
+"""site.json: geometry and radio parameters of a capture (format dtrack-site/1).
+
+Read strictly: every key is checked for presence, type and finiteness, unknown
+keys are errors, and each error names the file and the field.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dtrack.errors import SiteError
+from dtrack.geometry import wavelength_m
+from dtrack.io.atomic import write_text_atomic
+
+SITE_FORMAT = "dtrack-site/1"
+
+
+@dataclass(frozen=True)
+class Origin:
+    """Geodetic point (WGS-84) of the ENU frame's origin."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+
+
+@dataclass(frozen=True)
+class Illuminator:
+    """An LTE base station: position (ENU, m) and downlink carrier (Hz)."""
+
+    id: str
+    position_m: np.ndarray
+    carrier_hz: float
+
+    @property
+    def wavelength_m(self) -> float:
+        return float(wavelength_m(self.carrier_hz))
+
+
+@dataclass(frozen=True)
+class Receiver:
+    """A two-channel receiver listening to one illuminator."""
+
+    id: str
+    position_m: np.ndarray
+    illuminator: str
+    recording: str
+
+
+@dataclass(frozen=True)
+class Site:
+    """The geometry of a capture.
+
+    Attributes
+    ----------
+    illuminators : dict of str to Illuminator
+        In file order.
+    receivers : tuple of Receiver
+        In file order; this order indexes receivers everywhere in dtrack.
+    target_altitude_m : float or None
+        Known flight altitude (2-D tracking) or ``None`` (3-D may be possible).
+    origin : Origin or None
+    """
+
+    illuminators: dict
+    receivers: tuple
+    target_altitude_m: float | None = None
+    origin: Origin | None = None
+    frame: str = "enu"
+    path: str | None = field(default=None, compare=False)
+
+    @property
+    def receiver_ids(self) -> list[str]:
+        return [r.id for r in self.receivers]
+
+    def receiver_index(self, receiver_id: str) -> int:
+        return self.receiver_ids.index(receiver_id)
+
+    def illuminator_of(self, receiver: Receiver) -> Illuminator:
+        return self.illuminators[receiver.illuminator]
+
+    def receiver_arrays(self):
+        """Per-receiver arrays, in receiver order.
+
+        Returns
+        -------
+        receiver_m : ndarray, shape (n_rx, 3)
+        illuminator_m : ndarray, shape (n_rx, 3)
+            The position of each receiver's illuminator.
+        wavelength_m : ndarray, shape (n_rx,)
+        """
+        rx = np.array([r.position_m for r in self.receivers])
+        tx = np.array([self.illuminator_of(r).position_m for r in self.receivers])
+        lam = np.array([self.illuminator_of(r).wavelength_m for r in self.receivers])
+        return rx, tx, lam
+
+    @property
+    def is_planar(self) -> bool:
+        """True when the altitude is known and x, y are estimated."""
+        return self.target_altitude_m is not None
+
+    def to_json_dict(self) -> dict:
+        out = {"format": SITE_FORMAT, "frame": self.frame}
+        if self.origin is not None:
+            out["origin"] = {"lat_deg": self.origin.lat_deg, "lon_deg": self.origin.lon_deg,
+                             "alt_m": self.origin.alt_m}
+        if self.target_altitude_m is not None:
+            out["target_altitude_m"] = self.target_altitude_m
+        out["illuminators"] = [
+            {"id": i.id, "position_m": [float(x) for x in i.position_m], "carrier_hz": i.carrier_hz}
+            for i in self.illuminators.values()
+        ]
+        out["receivers"] = [
+            {"id": r.id, "position_m": [float(x) for x in r.position_m],
+             "illuminator": r.illuminator, "recording": r.recording}
+            for r in self.receivers
+        ]
+        return out
+
+
+_TOP_KEYS = {"format", "frame", "origin", "target_altitude_m", "illuminators", "receivers"}
+_ORIGIN_KEYS = {"lat_deg", "lon_deg", "alt_m"}
+_ILLUMINATOR_KEYS = {"id", "position_m", "carrier_hz"}
+_RECEIVER_KEYS = {"id", "position_m", "illuminator", "recording"}
+
+
+def _check_keys(path, where, obj, required, allowed):
+    if not isinstance(obj, dict):
+        raise SiteError(path, where or "(top level)", f"expected a JSON object, got {type(obj).__name__}")
+    prefix = f"{where}." if where else ""
+    for key in sorted(required - obj.keys()):
+        raise SiteError(path, f"{prefix}{key}", "missing required field")
+    for key in sorted(obj.keys() - allowed):
+        raise SiteError(path, f"{prefix}{key}", f"unknown field (allowed: {', '.join(sorted(allowed))})")
+
+
+def _number(path, where, value, positive=False):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SiteError(path, where, f"expected a number, got {json.dumps(value)}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise SiteError(path, where, f"expected a finite number, got {value}")
+    if positive and value <= 0:
+        raise SiteError(path, where, f"expected a positive number, got {value}")
+    return value
+
+
+def _identifier(path, where, value):
+    if not isinstance(value, str) or not value:
+        raise SiteError(path, where, f"expected a non-empty string, got {json.dumps(value)}")
+    if "," in value or "\n" in value or value != value.strip():
+        raise SiteError(path, where, f"id {value!r} may not hold commas, newlines or surrounding spaces")
+    return value
+
+
+def _position(path, where, value):
+    if not isinstance(value, list) or len(value) not in (2, 3):
+        raise SiteError(path, where, f"expected [x, y] or [x, y, z] in metres, got {json.dumps(value)}")
+    xyz = [_number(path, f"{where}[{i}]", v) for i, v in enumerate(value)]
+    if len(xyz) == 2:
+        xyz.append(0.0)
+    return np.array(xyz, dtype=float)
+
+
+def parse_site(obj, path="site.json") -> Site:
+    """Check a parsed site.json object and build a :class:`Site`.
+
+    Raises
+    ------
+    SiteError
+        On any violation of the format, naming the field.
+    """
+    path = os.fspath(path)
+    _check_keys(path, "", obj, {"format", "frame", "illuminators", "receivers"}, _TOP_KEYS)
+    if obj["format"] != SITE_FORMAT:
+        raise SiteError(path, "format", f"expected {SITE_FORMAT!r}, got {json.dumps(obj['format'])}")
+    if obj["frame"] != "enu":
+        raise SiteError(path, "frame", f"expected 'enu', got {json.dumps(obj['frame'])}")
+
+    origin = None
+    if "origin" in obj:
+        o = obj["origin"]
+        _check_keys(path, "origin", o, _ORIGIN_KEYS, _ORIGIN_KEYS)
+        lat = _number(path, "origin.lat_deg", o["lat_deg"])
+        lon = _number(path, "origin.lon_deg", o["lon_deg"])
+        if not -90.0 <= lat <= 90.0:
+            raise SiteError(path, "origin.lat_deg", f"expected a latitude in [-90, 90], got {lat}")
+        if not -180.0 <= lon <= 180.0:
+            raise SiteError(path, "origin.lon_deg", f"expected a longitude in [-180, 180], got {lon}")
+        origin = Origin(lat, lon, _number(path, "origin.alt_m", o["alt_m"]))
+
+    altitude = None
+    if "target_altitude_m" in obj:
+        altitude = _number(path, "target_altitude_m", obj["target_altitude_m"])
+
+    ills = obj["illuminators"]
+    if not isinstance(ills, list) or not ills:
+        raise SiteError(path, "illuminators", "expected a non-empty list")
+    illuminators = {}
+    for i, entry in enumerate(ills):
+        where = f"illuminators[{i}]"
+        _check_keys(path, where, entry, _ILLUMINATOR_KEYS, _ILLUMINATOR_KEYS)
+        ident = _identifier(path, f"{where}.id", entry["id"])
+        if ident in illuminators:
+            raise SiteError(path, f"{where}.id", f"duplicate illuminator id {ident!r}")
+        illuminators[ident] = Illuminator(
+            ident, _position(path, f"{where}.position_m", entry["position_m"]),
+            _number(path, f"{where}.carrier_hz", entry["carrier_hz"], positive=True))
+
+    rxs = obj["receivers"]
+    if not isinstance(rxs, list) or not rxs:
+        raise SiteError(path, "receivers", "expected a non-empty list")
+    receivers = []
+    seen, recordings = set(), set()
+    for i, entry in enumerate(rxs):
+        where = f"receivers[{i}]"
+        _check_keys(path, where, entry, _RECEIVER_KEYS, _RECEIVER_KEYS)
+        ident = _identifier(path, f"{where}.id", entry["id"])
+        if ident in seen:
+            raise SiteError(path, f"{where}.id", f"duplicate receiver id {ident!r}")
+        seen.add(ident)
+        ill = entry["illuminator"]
+        if not isinstance(ill, str) or ill not in illuminators:
+            raise SiteError(path, f"{where}.illuminator",
+                            f"unknown illuminator {json.dumps(ill)} (known: {', '.join(illuminators)})")
+        rec = entry["recording"]
+        if not isinstance(rec, str) or not rec or "/" in rec or "\\" in rec or rec in (".", ".."):
+            raise SiteError(path, f"{where}.recording",
+                            f"expected a base file name without directories, got {json.dumps(rec)}")
+        if rec in recordings:
+            raise SiteError(path, f"{where}.recording", f"recording {rec!r} is used by two receivers")
+        recordings.add(rec)
+        receivers.append(Receiver(ident, _position(path, f"{where}.position_m", entry["position_m"]), ill, rec))
+
+    return Site(illuminators, tuple(receivers), altitude, origin, "enu", path)
+
+
+def read_site(path) -> Site:
+    """Read and check a site.json file (or the site.json of a case folder)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "site.json"
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SiteError(path, "(file)", "file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SiteError(path, "(file)", f"cannot read: {exc}") from None
+    if not text.strip():
+        raise SiteError(path, "(file)", "file is empty")
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SiteError(path, f"(json, line {exc.lineno})", f"invalid JSON: {exc.msg}") from None
+    return parse_site(obj, path)
+
+
+def write_site(path, site: Site, protected=()) -> None:
+    """Write site.json atomically (never over a path in ``protected``)."""
+    write_text_atomic(path, json.dumps(site.to_json_dict(), indent=2) + "\n", protected)

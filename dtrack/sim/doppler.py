@@ -1,0 +1,151 @@
+"""Doppler-level simulator: what an ideal front end would hand the tracker.
+
+Each measurement is the mean bistatic Doppler over its integration window
+(the chord of the path length, :func:`dtrack.geometry.window_mean_doppler_hz`),
+stamped at the window's centre, plus optional Gaussian noise, dropouts (single
+instants and runs), gross outliers and the blindness of clutter cancellation
+near zero Doppler (forward scatter).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dtrack.geometry import window_mean_doppler_hz
+from dtrack.io.site import Site, write_site
+from dtrack.io.tables import DopplerMeasurements, Truth, write_dopplers, write_truth
+from dtrack.sim.scenarios import Scenario
+from dtrack.sim.trajectories import Trajectory
+
+
+@dataclass(frozen=True)
+class DopplerSimConfig:
+    """Parameters of the Doppler-level simulator.
+
+    Attributes
+    ----------
+    window_s : float
+        Integration window, s; each Doppler is the mean over it.
+    hop_s : float
+        Spacing of the measurement instants, s.
+    noise_hz : float
+        Standard deviation of independent Gaussian noise, Hz.
+    dropout_probability : float
+        Chance that a single instant is missing, per receiver.
+    dropout_runs_per_min : float
+        Rate of longer outages (1 to 2 s each) per receiver, per minute.
+    outlier_fraction : float
+        Fraction of the remaining measurements replaced by a gross outlier.
+    outlier_span_hz : float
+        Outliers are uniform in [-span, +span] Hz.
+    blind_below_hz : float
+        Measurements with |true Doppler| below this are dropped, as clutter
+        cancellation hides them (0 disables).
+    truth_step_s : float
+        Spacing of the rows of truth.csv, s.
+    """
+
+    window_s: float = 0.5
+    hop_s: float = 0.05
+    noise_hz: float = 1.0
+    dropout_probability: float = 0.0
+    dropout_runs_per_min: float = 0.0
+    outlier_fraction: float = 0.0
+    outlier_span_hz: float = 60.0
+    blind_below_hz: float = 0.0
+    truth_step_s: float = 0.05
+
+
+def measurement_times_s(duration_s: float, window_s: float, hop_s: float) -> np.ndarray:
+    """Centres of the windows that fit in a flight of ``duration_s``, s.
+
+    The first window starts at t = 0; centres are ``window_s / 2 + k hop_s``.
+    """
+    n = int(np.floor((duration_s - window_s) / hop_s + 1e-9)) + 1
+    return window_s / 2 + hop_s * np.arange(max(n, 0))
+
+
+def mean_dopplers_hz(site: Site, flight: Trajectory, t_s, window_s: float) -> np.ndarray:
+    """Noise-free window-mean Doppler of every receiver at instants ``t_s``.
+
+    Returns
+    -------
+    ndarray, shape (n_receivers, n_instants), Hz
+    """
+    t = np.asarray(t_s, dtype=float)
+    rx, tx, lam = site.receiver_arrays()
+    start = flight.position_at(t - window_s / 2)[None]
+    end = flight.position_at(t + window_s / 2)[None]
+    return window_mean_doppler_hz(start, end, tx[:, None], rx[:, None], lam[:, None], window_s)
+
+
+def simulate_dopplers(site: Site, flight: Trajectory, rng: np.random.Generator,
+                      config: DopplerSimConfig = DopplerSimConfig()):
+    """Noisy, gappy Doppler measurements of a flight.
+
+    Returns
+    -------
+    measurements : DopplerMeasurements
+    clean_hz : ndarray, shape (n_receivers, n_instants)
+        The noise-free window means at ``t_s``, for evaluation.
+    t_s : ndarray, shape (n_instants,)
+    """
+    c = config
+    t = measurement_times_s(flight.duration_s, c.window_s, c.hop_s)
+    clean = mean_dopplers_hz(site, flight, t, c.window_s)
+    n_rx, n_t = clean.shape
+    noisy = clean + c.noise_hz * rng.standard_normal(clean.shape)
+    keep = np.ones(clean.shape, dtype=bool)
+    if c.dropout_probability > 0:
+        keep &= rng.random(clean.shape) >= c.dropout_probability
+    if c.dropout_runs_per_min > 0:
+        duration_min = (t[-1] - t[0] + c.hop_s) / 60.0 if n_t else 0.0
+        for i in range(n_rx):
+            for _ in range(rng.poisson(c.dropout_runs_per_min * duration_min)):
+                start = rng.uniform(t[0], t[-1])
+                keep[i, (t >= start) & (t < start + rng.uniform(1.0, 2.0))] = False
+    if c.outlier_fraction > 0:
+        wild = rng.random(clean.shape) < c.outlier_fraction
+        noisy[wild] = rng.uniform(-c.outlier_span_hz, c.outlier_span_hz, size=int(wild.sum()))
+    if c.blind_below_hz > 0:
+        keep &= np.abs(clean) >= c.blind_below_hz
+    ids = np.array(site.receiver_ids)
+    ii, kk = np.nonzero(keep)
+    measurements = DopplerMeasurements(t[kk], ids[ii], noisy[ii, kk])
+    return measurements, clean, t
+
+
+def truth_of(flight: Trajectory, step_s: float, planar: bool) -> Truth:
+    """Ground truth sampled every ``step_s`` over the whole flight."""
+    t = np.arange(0.0, flight.duration_s + 1e-9, step_s)
+    pos = flight.position_at(t)
+    return Truth(t, pos[:, :2] if planar else pos)
+
+
+def write_doppler_case(out_dir, scenario: Scenario, config: DopplerSimConfig = DopplerSimConfig()):
+    """Simulate a scenario at Doppler level and write its case folder.
+
+    Writes ``site.json``, ``dopplers.csv`` and ``truth.csv`` (x, y, z: the
+    altitude is part of the truth even when it is known).
+
+    Returns
+    -------
+    dict
+        Paths written and a few facts of the case (duration, counts).
+    """
+    out = Path(out_dir)
+    site, flight, rng = scenario.build()
+    measurements, clean, t = simulate_dopplers(site, flight, rng, config)
+    write_site(out / "site.json", site)
+    write_dopplers(out / "dopplers.csv", measurements)
+    write_truth(out / "truth.csv", truth_of(flight, config.truth_step_s, planar=False))
+    return {
+        "case": str(out),
+        "duration_s": flight.duration_s,
+        "instants": int(len(t)),
+        "measurements": int(len(measurements)),
+        "receivers": site.receiver_ids,
+    }
