@@ -160,7 +160,8 @@ def make_flight(kind: str, rng: np.random.Generator, *, area_center_m=(0.0, 0.0)
         hover_s = float(rng.uniform(2.0, 4.0))
         turn = np.deg2rad(rng.uniform(60, 120)) * rng.choice([-1, 1])
         headings = [heading0, heading0 + turn]
-        lengths = rng.uniform(10.0, max_leg, size=2)
+        # Short enough that two legs at 60 degrees still fit in the area.
+        lengths = rng.uniform(10.0, min(20.0, max_leg), size=2)
 
     if kind == "curve":
         # A Lissajous-like curve: two random sinusoids per axis, sized to the
@@ -172,10 +173,10 @@ def make_flight(kind: str, rng: np.random.Generator, *, area_center_m=(0.0, 0.0)
         phase = rng.uniform(0, 2 * np.pi, size=(2, 2))
         w = 2 * np.pi * freq
         arg = w[:, :, None] * t + phase[:, :, None]
-        acc_bound = (amp * w**2).sum(1).max()
+        acc_bound = np.linalg.norm((amp * w**2).sum(1))
         if acc_bound > accel_max_mps2:
             w *= np.sqrt(accel_max_mps2 / acc_bound)
-        speed_bound = (amp * w).sum(1).max()
+        speed_bound = np.linalg.norm((amp * w).sum(1))
         if speed_bound > 4.0:
             w *= 4.0 / speed_bound
         arg = w[:, :, None] * t + phase[:, :, None]
