@@ -1,0 +1,102 @@
+"""Tuning parameters of the back end, one documented field each.
+
+The fields map one to one onto a ``[backend]`` TOML table and onto
+``--field-name`` flags of ``scripts/track.py`` (:mod:`dtrack.config`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from dtrack.errors import ConfigError
+
+MODES = ("online", "batch")
+NOISE_MODELS = ("independent", "overlap")
+ROBUST_LOSSES = ("none", "huber", "cauchy")
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Parameters of the tracker.
+
+    Attributes
+    ----------
+    mode : str
+        ``online`` (causal fixed-lag smoother, then the full smoothed track) or
+        ``batch`` (one Levenberg-Marquardt solve of the whole graph).
+    noise_hz : float
+        Standard deviation of one Doppler's error, Hz.
+    noise_model : str
+        ``independent``: each Doppler's error is independent with
+        ``noise_hz``.  ``overlap``: windows overlapping ``window_s / hop``
+        times share their noise, so each Doppler counts as that fraction of an
+        independent one (variance inflated by the overlap; see docs/backend.md).
+    accel_psd_m2ps3 : float
+        Motion intensity ``q``: spectral density of the white-noise
+        acceleration per axis, m^2/s^3.
+    window_s : float
+        CAF integration window of the Dopplers, s (0: instantaneous Dopplers).
+    robust : str
+        ``none``, ``huber`` or ``cauchy`` loss on the Doppler factors.
+    robust_k : float
+        Threshold of the robust loss, in sigmas.
+    lag_s : float
+        Lag of the online fixed-lag smoother, s.
+    startup_s : float
+        Online start-up: seconds of Dopplers buffered for the initialiser
+        before the first causal estimate.
+    init_grid_m : float
+        Spacing of the initialiser's grid of candidate start positions, m.
+    init_margin_m : float
+        Margin added around the receivers' bounding box for the initialiser's
+        region, m.
+    init_keep : int
+        Candidates the initialiser refines.
+    init_horizon_s : float
+        Seconds of data the initialiser scores candidates on (batch mode).
+    max_iterations : int
+        Levenberg-Marquardt iteration limit.
+    chi2_confidence : float
+        Confidence of the chi-square test of the final cost.
+    """
+
+    mode: str = "online"
+    noise_hz: float = 1.0
+    noise_model: str = "independent"
+    accel_psd_m2ps3: float = 1.0
+    window_s: float = 0.5
+    robust: str = "huber"
+    robust_k: float = 1.345
+    lag_s: float = 2.0
+    startup_s: float = 4.0
+    init_grid_m: float = 2.0
+    init_margin_m: float = 20.0
+    init_keep: int = 6
+    init_horizon_s: float = 6.0
+    max_iterations: int = 50
+    chi2_confidence: float = 0.999
+
+    def validate(self, path="config") -> "BackendConfig":
+        """Raise :class:`ConfigError` for a value out of range; return self."""
+        def bad(field, msg):
+            raise ConfigError(path, f"backend.{field}", msg)
+        if self.mode not in MODES:
+            bad("mode", f"expected one of {', '.join(MODES)}, got {self.mode!r}")
+        if self.noise_model not in NOISE_MODELS:
+            bad("noise_model", f"expected one of {', '.join(NOISE_MODELS)}, got {self.noise_model!r}")
+        if self.robust not in ROBUST_LOSSES:
+            bad("robust", f"expected one of {', '.join(ROBUST_LOSSES)}, got {self.robust!r}")
+        for name in ("noise_hz", "accel_psd_m2ps3", "robust_k", "lag_s", "init_grid_m",
+                     "init_horizon_s"):
+            if not getattr(self, name) > 0:
+                bad(name, f"expected a positive number, got {getattr(self, name)}")
+        for name in ("window_s", "startup_s", "init_margin_m"):
+            if not getattr(self, name) >= 0:
+                bad(name, f"expected a number >= 0, got {getattr(self, name)}")
+        if self.init_keep < 1:
+            bad("init_keep", f"expected an integer >= 1, got {self.init_keep}")
+        if self.max_iterations < 1:
+            bad("max_iterations", f"expected an integer >= 1, got {self.max_iterations}")
+        if not 0 < self.chi2_confidence < 1:
+            bad("chi2_confidence", f"expected a number in (0, 1), got {self.chi2_confidence}")
+        return self

@@ -1,0 +1,354 @@
+r"""The factor graph of a case: Doppler factors and constant-velocity links.
+
+One :class:`Problem` holds everything the estimators share: the state grid,
+where each Doppler's window falls on it, the per-measurement geometry, the
+noise and the motion model.  From it come
+
+- the GTSAM graph (:meth:`Problem.graph`): a
+  :func:`factors.doppler_factor` per Doppler and a
+  ``gtsam.WnoaMotionFactorPoint2/3`` per consecutive pair of states, used by
+  the online smoother and by ``gtsam.Marginals``;
+- the same graph linearised in one vectorised pass (:meth:`Problem.linearize`),
+  used by the Python-driven Levenberg-Marquardt of :mod:`dtrack.backend.batch`.
+  It calls :func:`dtrack.backend.models.predict_doppler` on all measurements
+  at once; tests check it against ``graph.linearize`` entry by entry.
+
+State vector layout (for the vectorised path): ``x`` of shape ``(n, 2 d)``,
+row ``k = [p_k, v_k]``; the flat index of state ``k``'s component ``j`` is
+``2 d k + j``.
+
+Whitened residuals: Doppler ``r = (h - z) / sigma`` (robust losses reweight
+it by ``sqrt(w(r))`` as GTSAM's ``noiseModel.Robust`` does); motion
+``R_q [p_{k+1} - p_k - dt v_k; v_{k+1} - v_k]`` with ``R_q^T R_q = Q^{-1}``.
+Cost ``= sum rho(r) + 1/2 |motion|^2 (+ priors)``, GTSAM's ``graph.error``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+import scipy.sparse as sp
+
+from dtrack import geometry
+from dtrack.backend.config import BackendConfig
+from dtrack.backend.models import (ConstantVelocity, StateGrid, WindowLayout, layout_windows,
+                                   make_state_grid, predict_doppler)
+from dtrack.backend.noise import effective_sigma_hz
+from dtrack.errors import UnobservableError
+from dtrack.io.site import Site
+from dtrack.io.tables import DopplerMeasurements
+from factors import P, V, DopplerGeometry, doppler_factor, noise_model
+
+
+def check_observable(site: Site) -> int:
+    """Dimension of the problem (2 or 3), or :class:`UnobservableError`.
+
+    A known altitude gives 2-D (x, y) and needs two receivers at least; 3-D
+    needs four: with three Dopplers per instant for six unknowns per state
+    the altitude is practically unobservable.
+    """
+    n = len(site.receivers)
+    if site.is_planar:
+        if n < 2:
+            raise UnobservableError(
+                f"{site.path or 'site.json'}: receivers: 2-D tracking needs at least 2 receivers, "
+                f"the site has {n}")
+        return 2
+    if n < 4:
+        raise UnobservableError(
+            f"{site.path or 'site.json'}: target_altitude_m: absent, so the altitude would be "
+            f"estimated too, which needs at least 4 receivers (the site has {n}); give "
+            "target_altitude_m for 2-D tracking or add receivers")
+    return 3
+
+
+def robust_weight_and_loss(r, robust: str, k: float):
+    """GTSAM's M-estimator weight ``w(r)`` and loss ``rho(r)`` on whitened residuals.
+
+    Huber: ``rho = r^2/2`` for ``|r| <= k``, else ``k |r| - k^2/2``;
+    ``w = min(1, k/|r|)``.  Cauchy: ``rho = k^2/2 log(1 + r^2/k^2)``,
+    ``w = 1 / (1 + r^2/k^2)``.  None: ``rho = r^2/2``, ``w = 1``.
+    """
+    r = np.asarray(r, dtype=float)
+    a = np.abs(r)
+    if robust == "none":
+        return np.ones_like(r), 0.5 * r * r
+    if robust == "huber":
+        inside = a <= k
+        w = np.where(inside, 1.0, k / np.maximum(a, 1e-300))
+        return w, np.where(inside, 0.5 * r * r, k * a - 0.5 * k * k)
+    if robust == "cauchy":
+        s = 1.0 + (r / k) ** 2
+        return 1.0 / s, 0.5 * k * k * np.log(s)
+    raise ValueError(f"unknown robust loss {robust!r}")
+
+
+@dataclass
+class Problem:
+    """A case's estimation problem on a state grid (see module doc).
+
+    Attributes
+    ----------
+    dim : int
+        2 (x, y at ``altitude_m``) or 3.
+    grid : StateGrid
+    layout : WindowLayout
+        Window ends of each measurement on the grid.
+    t_s, doppler_hz, sigma_hz : ndarray, shape (m,)
+    receiver_index : ndarray of int, shape (m,)
+        Index into ``site.receivers``.
+    illuminator_m, receiver_m : ndarray, shape (m, 3)
+    wavelength_m : ndarray, shape (m,)
+    motion : ConstantVelocity
+    config : BackendConfig
+    """
+
+    site: Site
+    dim: int
+    grid: StateGrid
+    layout: WindowLayout
+    t_s: np.ndarray
+    doppler_hz: np.ndarray
+    sigma_hz: np.ndarray
+    receiver_index: np.ndarray
+    illuminator_m: np.ndarray
+    receiver_m: np.ndarray
+    wavelength_m: np.ndarray
+    motion: ConstantVelocity
+    config: BackendConfig
+    _motion_cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def altitude_m(self):
+        return self.site.target_altitude_m
+
+    @property
+    def n_states(self) -> int:
+        return self.grid.n
+
+    @property
+    def n_measurements(self) -> int:
+        return len(self.t_s)
+
+    @property
+    def state_size(self) -> int:
+        return 2 * self.dim
+
+    # ------------------------------------------------------------ GTSAM graph
+
+    def doppler_geometry(self, i: int) -> DopplerGeometry:
+        return DopplerGeometry(self.illuminator_m[i], self.receiver_m[i], float(self.wavelength_m[i]),
+                               self.layout.window_s, self.altitude_m)
+
+    def doppler_noise(self, i: int):
+        return noise_model(float(self.sigma_hz[i]), self.config.robust, self.config.robust_k)
+
+    def doppler_factor(self, i: int):
+        """The GTSAM factor of measurement ``i``."""
+        lay = self.layout
+        return doppler_factor(float(self.doppler_hz[i]), self.doppler_geometry(i),
+                              int(lay.start_index[i]), int(lay.end_index[i]),
+                              float(lay.start_offset_s[i]), float(lay.end_offset_s[i]),
+                              self.doppler_noise(i))
+
+    def motion_factor(self, k: int):
+        """GTSAM's WNOA link between states ``k`` and ``k + 1``."""
+        t0 = float(self.grid.t_s[k])
+        q = np.full(self.dim, self.motion.accel_psd_m2ps3)
+        cls = gtsam.WnoaMotionFactorPoint2 if self.dim == 2 else gtsam.WnoaMotionFactorPoint3
+        return cls(gtsam.StateData(P(k), V(k), t0),
+                   gtsam.StateData(P(k + 1), V(k + 1), t0 + self.grid.step_s), q)
+
+    def graph(self, measurements=None, states=None) -> gtsam.NonlinearFactorGraph:
+        """The nonlinear graph of some measurements and the links between some states.
+
+        Parameters
+        ----------
+        measurements : array_like of int, optional
+            Measurement indices (all by default).
+        states : range, optional
+            States whose consecutive links are included (all by default).
+        """
+        g = gtsam.NonlinearFactorGraph()
+        for i in (range(self.n_measurements) if measurements is None else measurements):
+            g.add(self.doppler_factor(int(i)))
+        states = range(self.n_states) if states is None else states
+        for k in list(states)[:-1]:
+            g.add(self.motion_factor(k))
+        return g
+
+    def values(self, x, states=None) -> gtsam.Values:
+        """GTSAM Values of the state array ``x`` (n, 2 d)."""
+        vals = gtsam.Values()
+        d = self.dim
+        for k in (range(self.n_states) if states is None else states):
+            vals.insert(P(k), np.array(x[k, :d], dtype=float))
+            vals.insert(V(k), np.array(x[k, d:], dtype=float))
+        return vals
+
+    def states_from_values(self, values: gtsam.Values, states=None) -> np.ndarray:
+        states = range(self.n_states) if states is None else states
+        return np.array([np.concatenate([values.atVector(P(k)), values.atVector(V(k))])
+                         for k in states])
+
+    # --------------------------------------------------- vectorised linearise
+
+    def _lift(self, pos):
+        return geometry.lift_planar(pos, self.altitude_m) if self.dim == 2 else pos
+
+    def _lift_v(self, vel):
+        return geometry.lift_planar_velocity(vel) if self.dim == 2 else vel
+
+    def doppler_residuals(self, x, measurements=None):
+        """Predicted minus measured Doppler and the Jacobian terms, vectorised.
+
+        Returns
+        -------
+        error_hz : ndarray, shape (m,)
+        terms : four ndarrays, shape (m, d)
+            d e / d p_start, d v_start, d p_end, d v_end (planar columns in 2-D).
+        """
+        idx = slice(None) if measurements is None else np.asarray(measurements)
+        lay = self.layout
+        d = self.dim
+        a, b = lay.start_index[idx], lay.end_index[idx]
+        h, terms = predict_doppler(self._lift(x[a, :d]), self._lift_v(x[a, d:]),
+                                   self._lift(x[b, :d]), self._lift_v(x[b, d:]),
+                                   lay.start_offset_s[idx], lay.end_offset_s[idx],
+                                   self.illuminator_m[idx], self.receiver_m[idx],
+                                   self.wavelength_m[idx], lay.window_s)
+        if lay.window_s == 0:
+            terms = (terms[0], terms[1], np.zeros_like(terms[0]), np.zeros_like(terms[0]))
+        return h - self.doppler_hz[idx], tuple(t[..., :d] for t in terms)
+
+    def _motion_system(self):
+        """Constant whitened motion Jacobian (sparse) for all links."""
+        if "A" in self._motion_cache:
+            return self._motion_cache["A"], self._motion_cache["R"]
+        d, s, n = self.dim, self.state_size, self.n_states
+        cov = self.motion.process_covariance(self.grid.step_s, d)
+        # R^T R = Q^{-1}: R = inverse of the transposed lower Cholesky factor.
+        R = np.linalg.inv(np.linalg.cholesky(cov))
+        F = self.motion.transition(self.grid.step_s, d)
+        blk0 = -R @ F  # acting on x_k
+        blk1 = R       # acting on x_{k+1}
+        rows, cols, vals = [], [], []
+        for k in range(n - 1):
+            r0 = k * s
+            rr, cc = np.meshgrid(np.arange(s), np.arange(s), indexing="ij")
+            rows += [r0 + rr.ravel(), r0 + rr.ravel()]
+            cols += [k * s + cc.ravel(), (k + 1) * s + cc.ravel()]
+            vals += [blk0.ravel(), blk1.ravel()]
+        if rows:
+            A = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                              shape=((n - 1) * s, n * s))
+        else:
+            A = sp.csr_matrix((0, n * s))
+        self._motion_cache["A"], self._motion_cache["R"] = A, R
+        return A, R
+
+    def linearize(self, x, priors=()):
+        """Whitened Jacobian, whitened residual and cost at ``x``.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n, 2 d)
+        priors : sequence of (k, mean (2 d,), covariance (2 d, 2 d))
+            Gaussian priors on whole states.
+
+        Returns
+        -------
+        A : scipy.sparse.csr_matrix, shape (rows, n 2 d)
+        b : ndarray, shape (rows,)
+            Such that the linearised cost is ``1/2 |A dx + b|^2``.
+        cost : float
+            The nonlinear cost at ``x`` (GTSAM's ``graph.error``).
+        """
+        d, s, n = self.dim, self.state_size, self.n_states
+        m = self.n_measurements
+        err, terms = self.doppler_residuals(x)
+        r = err / self.sigma_hz
+        w, loss = robust_weight_and_loss(r, self.config.robust, self.config.robust_k)
+        scale = np.sqrt(w) / self.sigma_hz
+        lay = self.layout
+        rows, cols, vals = [], [], []
+        comp = np.arange(d)
+        offsets = (0, d, 0, d)
+        index = (lay.start_index, lay.start_index, lay.end_index, lay.end_index)
+        for role in range(4):
+            if role in (1, 3) and lay.window_s != 0:
+                off = lay.start_offset_s if role == 1 else lay.end_offset_s
+                if not np.any(off):
+                    continue
+            if role >= 2 and lay.window_s == 0:
+                continue
+            rows.append(np.repeat(np.arange(m), d))
+            cols.append((index[role][:, None] * s + offsets[role] + comp[None]).ravel())
+            vals.append((terms[role] * scale[:, None]).ravel())
+        A_meas = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                               shape=(m, n * s))
+        b_meas = np.sqrt(w) * r
+        A_mot, R = self._motion_system()
+        flat = x.reshape(-1)
+        b_mot = A_mot @ flat
+        blocks_A, blocks_b = [A_meas, A_mot], [b_meas, b_mot]
+        cost = float(loss.sum() + 0.5 * b_mot @ b_mot)
+        for k, mean, cov in priors:
+            Rp = np.linalg.inv(np.linalg.cholesky(np.asarray(cov, dtype=float)))
+            Ap = sp.csr_matrix((Rp.ravel(), (np.repeat(np.arange(s), s),
+                                             np.tile(k * s + np.arange(s), s))), shape=(s, n * s))
+            bp = Rp @ (x[k] - np.asarray(mean, dtype=float))
+            blocks_A.append(Ap)
+            blocks_b.append(bp)
+            cost += 0.5 * float(bp @ bp)
+        return sp.vstack(blocks_A, format="csr"), np.concatenate(blocks_b), cost
+
+    def cost(self, x, priors=()) -> float:
+        """The nonlinear cost at ``x`` without forming Jacobians."""
+        err, _ = self.doppler_residuals(x)
+        _, loss = robust_weight_and_loss(err / self.sigma_hz, self.config.robust,
+                                         self.config.robust_k)
+        A_mot, _ = self._motion_system()
+        b_mot = A_mot @ x.reshape(-1)
+        cost = float(loss.sum() + 0.5 * b_mot @ b_mot)
+        for k, mean, cov in priors:
+            e = x[k] - np.asarray(mean, dtype=float)
+            cost += 0.5 * float(e @ np.linalg.solve(np.asarray(cov, dtype=float), e))
+        return cost
+
+    def subset(self, t_max_s: float) -> "Problem":
+        """The problem restricted to measurements stamped up to ``t_max_s``."""
+        keep = self.t_s <= t_max_s + 1e-9
+        n = int(self.layout.end_index[keep].max()) + 1 if keep.any() else 1
+        grid = StateGrid(self.grid.t0_s, self.grid.step_s, n)
+        lay = self.layout
+        layout = WindowLayout(lay.start_index[keep], lay.end_index[keep], lay.start_offset_s[keep],
+                              lay.end_offset_s[keep], lay.window_s)
+        return Problem(self.site, self.dim, grid, layout, self.t_s[keep], self.doppler_hz[keep],
+                       self.sigma_hz[keep], self.receiver_index[keep], self.illuminator_m[keep],
+                       self.receiver_m[keep], self.wavelength_m[keep], self.motion, self.config)
+
+
+def build_problem(site: Site, measurements: DopplerMeasurements, config: BackendConfig,
+                  step_s: float | None = None) -> Problem:
+    """Lay a case's Dopplers out on a state grid.
+
+    Raises
+    ------
+    UnobservableError
+        3-D with fewer than four receivers (see :func:`check_observable`), or
+        no measurements.
+    """
+    dim = check_observable(site)
+    if len(measurements) == 0:
+        raise UnobservableError("no Doppler measurements to track")
+    grid = make_state_grid(measurements.t_s, config.window_s, step_s)
+    layout = layout_windows(grid, measurements.t_s, config.window_s)
+    rx_index = measurements.receiver_indices(site.receiver_ids)
+    rx, tx, lam = site.receiver_arrays()
+    sigma = np.full(len(measurements), effective_sigma_hz(config, grid.step_s))
+    return Problem(site, dim, grid, layout, measurements.t_s.copy(), measurements.doppler_hz.copy(),
+                   sigma, rx_index, tx[rx_index], rx[rx_index], lam[rx_index],
+                   ConstantVelocity(config.accel_psd_m2ps3), config)

@@ -1,0 +1,262 @@
+r"""Global initialiser: a start without a known position.
+
+The start position is only weakly observable, so a local solver from a
+guess ends in wrong minima.  This initialiser searches the whole region the
+receivers cover, derived from the site (never from the truth):
+
+1. Region: the receivers' bounding box in x, y grown by ``init_margin_m``
+   (in 3-D, heights from 0 to the highest node plus the margin).  A grid of
+   candidate start positions with spacing ``init_grid_m`` covers it.
+2. Dead reckoning, all candidates at once: at each state instant the
+   velocity is the least-squares solution of that instant's Dopplers read as
+   instantaneous, ``f_i = -(u_tx,i + u_rx,i) . v / lam_i`` at the candidate's
+   current position, and the position advances by ``v dt``.  The score is
+   the sum over instants of the (clipped) squared residuals of those fits,
+   in sigma units, over the first ``init_horizon_s`` seconds: with more
+   Dopplers than velocity components it measures how well a start explains
+   the data.
+3. The ``init_keep`` best distinct candidates are refined by
+   Levenberg-Marquardt on the horizon's graph; the lowest final cost wins.
+4. :func:`chi_square_test` of a final cost says whether a solution is
+   trustworthy.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from dtrack import geometry
+from dtrack.backend.batch import levenberg_marquardt
+from dtrack.backend.graph import Problem
+
+#: Squared residual (sigma units) at which one instant's score is clipped,
+#: so a gross outlier cannot dominate a candidate's score.
+SCORE_CLIP = 25.0
+
+
+def search_region(site, dim: int, margin_m: float):
+    """Bounding box ``(lo, hi)`` of the candidate start positions, m.
+
+    x, y: the receivers' extent grown by ``margin_m``; z (3-D): from 0 to the
+    highest receiver or illuminator plus ``margin_m``.
+    """
+    rx, tx, _ = site.receiver_arrays()
+    lo = rx[:, :2].min(0) - margin_m
+    hi = rx[:, :2].max(0) + margin_m
+    if dim == 3:
+        top = max(rx[:, 2].max(), 0.0) + margin_m
+        lo = np.append(lo, 0.0)
+        hi = np.append(hi, top)
+    return lo, hi
+
+
+def candidate_grid(lo, hi, spacing_m: float) -> np.ndarray:
+    """Grid points covering the box (inclusive), shape (c, d)."""
+    axes = [np.arange(a, b + 1e-9, spacing_m) for a, b in zip(lo, hi)]
+    mesh = np.meshgrid(*axes, indexing="ij")
+    return np.stack([m.ravel() for m in mesh], axis=1)
+
+
+def _instant_table(problem: Problem):
+    """Dopplers by state index (nearest the stamp) and receiver: NaN where missing."""
+    n_rx = len(problem.site.receivers)
+    table = np.full((problem.n_states, n_rx), np.nan)
+    k = problem.grid.nearest(problem.t_s)
+    table[k, problem.receiver_index] = problem.doppler_hz
+    return table
+
+
+def dead_reckon(problem: Problem, starts_m, n_states: int | None = None):
+    """Dead-reckon every candidate start with least-squares velocities.
+
+    Parameters
+    ----------
+    starts_m : ndarray, shape (c, d)
+        Candidate positions of state 0.
+    n_states : int, optional
+        States to run over (all by default).
+
+    Returns
+    -------
+    x : ndarray, shape (c, n, 2 d)
+        States ``[p, v]`` of each candidate.
+    score : ndarray, shape (c,)
+        Clipped sum of squared least-squares residuals, sigma units.
+    """
+    d = problem.dim
+    n = problem.n_states if n_states is None else min(n_states, problem.n_states)
+    table = _instant_table(problem)[:n]
+    rx, tx, lam = problem.site.receiver_arrays()
+    sigma = float(problem.sigma_hz[0]) if problem.n_measurements else 1.0
+    starts = np.asarray(starts_m, dtype=float)
+    c = len(starts)
+    x = np.zeros((c, n, 2 * d))
+    score = np.zeros(c)
+    p = starts.copy()
+    v = np.zeros((c, d))
+    dt = problem.grid.step_s
+    ridge = 1e-6 * np.eye(d)
+    for k in range(n):
+        f = table[k]
+        have = np.isfinite(f)
+        if have.sum() >= d:
+            p3 = geometry.lift_planar(p, problem.altitude_m) if d == 2 else p
+            _, grad = geometry.bistatic_range_gradient(p3[:, None], tx[None, have], rx[None, have])
+            a = -grad[..., :d] / lam[None, have, None]          # (c, r, d)
+            normal = np.einsum("cri,crj->cij", a, a) + ridge
+            rhs = np.einsum("cri,r->ci", a, f[have])
+            v = np.linalg.solve(normal, rhs[..., None])[..., 0]
+            res = np.einsum("cri,ci->cr", a, v) - f[have]
+            score += np.minimum((res / sigma) ** 2, SCORE_CLIP).sum(1)
+        x[:, k, :d] = p
+        x[:, k, d:] = v
+        p = p + v * dt
+    # States before the first Dopplers (the grid's lead-in) hold no velocity fit
+    # yet: give them the first fitted velocity, back-propagated.
+    first = int(np.argmax(np.isfinite(table).sum(1) >= d)) if n else 0
+    if first > 0:
+        v0 = x[:, first, d:]
+        for k in range(first - 1, -1, -1):
+            x[:, k, d:] = v0
+            x[:, k, :d] = x[:, k + 1, :d] - v0 * dt
+    return x, score
+
+
+def extend_by_dead_reckoning(problem: Problem, x_head: np.ndarray) -> np.ndarray:
+    """States over the whole grid continuing a solved head ``x_head`` (h, 2 d)."""
+    d = problem.dim
+    h = len(x_head)
+    if h >= problem.n_states:
+        return x_head[:problem.n_states].copy()
+    sub = _SuffixView(problem, h - 1)
+    tail, _ = dead_reckon(sub, x_head[-1:, :d])
+    out = np.concatenate([x_head[:-1], tail[0]], axis=0)
+    # keep the solved velocity at the junction when the tail has no fit there
+    return out
+
+
+class _SuffixView:
+    """A problem seen from state ``k0`` on (for dead-reckoning a tail)."""
+
+    def __init__(self, problem: Problem, k0: int):
+        self._p, self._k0 = problem, k0
+        self.dim = problem.dim
+        self.site = problem.site
+        self.altitude_m = problem.altitude_m
+        self.n_states = problem.n_states - k0
+        self.sigma_hz = problem.sigma_hz
+        self.n_measurements = problem.n_measurements
+        g = problem.grid
+        from dtrack.backend.models import StateGrid
+        self.grid = StateGrid(g.t0_s + k0 * g.step_s, g.step_s, self.n_states)
+        keep = problem.grid.nearest(problem.t_s) >= k0
+        self.t_s = problem.t_s[keep]
+        self.receiver_index = problem.receiver_index[keep]
+        self.doppler_hz = problem.doppler_hz[keep]
+
+
+def _distinct_best(starts, score, keep: int, min_separation_m: float):
+    order = np.argsort(score)
+    chosen = []
+    for i in order:
+        if all(np.linalg.norm(starts[i] - starts[j]) >= min_separation_m for j in chosen):
+            chosen.append(int(i))
+            if len(chosen) == keep:
+                break
+    return chosen
+
+
+@dataclass
+class ChiSquareTest:
+    """Test of a final cost against its distribution under the model.
+
+    ``statistic = 2 cost`` is compared with the ``confidence`` quantile of a
+    chi-square with ``dof = residual rows - unknowns``.  With a robust loss
+    ``2 rho(r) <= r^2``, so the test errs on the side of trusting; wrong
+    minima have costs tens to hundreds of times the right one and fail it.
+    """
+
+    statistic: float
+    dof: int
+    threshold: float
+    p_value: float
+    passed: bool
+
+    def to_dict(self):
+        return {"statistic": self.statistic, "dof": self.dof, "threshold": self.threshold,
+                "p_value": self.p_value, "passed": self.passed}
+
+
+def chi_square_test(problem: Problem, cost: float, confidence: float, n_prior_rows: int = 0):
+    """Chi-square test of a final cost (see :class:`ChiSquareTest`)."""
+    s = problem.state_size
+    rows = problem.n_measurements + (problem.n_states - 1) * s + n_prior_rows
+    dof = max(1, rows - problem.n_states * s)
+    stat = 2.0 * float(cost)
+    thr = float(stats.chi2.ppf(confidence, dof))
+    return ChiSquareTest(stat, int(dof), thr, float(stats.chi2.sf(stat, dof)), bool(stat <= thr))
+
+
+@dataclass
+class InitResult:
+    """What the initialiser found.
+
+    Attributes
+    ----------
+    x : ndarray, shape (h, 2 d)
+        Refined states over the horizon's grid.
+    cost : float
+    test : ChiSquareTest
+    horizon_s : float
+    candidates : int
+        Grid candidates scored.
+    refined : list of dict
+        Each refined candidate: start, score, final cost.
+    region_lo_m, region_hi_m : ndarray
+    elapsed_s : float
+    """
+
+    x: np.ndarray
+    cost: float
+    test: ChiSquareTest
+    horizon_s: float
+    candidates: int
+    refined: list
+    region_lo_m: np.ndarray
+    region_hi_m: np.ndarray
+    elapsed_s: float
+    problem: Problem
+
+    def to_dict(self):
+        d = self.problem.dim
+        return {"horizon_s": self.horizon_s, "candidates": self.candidates,
+                "region_lo_m": self.region_lo_m.tolist(), "region_hi_m": self.region_hi_m.tolist(),
+                "start_m": self.x[0, :d].tolist(), "cost": self.cost, "test": self.test.to_dict(),
+                "refined": self.refined, "elapsed_s": self.elapsed_s}
+
+
+def initialise(problem: Problem, horizon_s: float | None = None) -> InitResult:
+    """Find the start on the first ``horizon_s`` seconds of a problem (module doc)."""
+    t0 = time.perf_counter()
+    cfg = problem.config
+    horizon = cfg.init_horizon_s if horizon_s is None else horizon_s
+    head = problem.subset(float(problem.t_s.min()) + horizon)
+    lo, hi = search_region(problem.site, problem.dim, cfg.init_margin_m)
+    starts = candidate_grid(lo, hi, cfg.init_grid_m)
+    x_all, score = dead_reckon(head, starts)
+    chosen = _distinct_best(x_all[:, 0, :problem.dim], score, cfg.init_keep, 2.5 * cfg.init_grid_m)
+    refined = []
+    best = None
+    for i in chosen:
+        sol = levenberg_marquardt(head, x_all[i], max_iterations=cfg.max_iterations)
+        refined.append({"start_m": x_all[i, 0, :problem.dim].tolist(), "score": float(score[i]),
+                        "cost": sol.cost, "iterations": sol.iterations})
+        if best is None or sol.cost < best.cost:
+            best = sol
+    test = chi_square_test(head, best.cost, cfg.chi2_confidence)
+    return InitResult(best.x, best.cost, test, float(head.t_s.max() - head.t_s.min()),
+                      len(starts), refined, lo, hi, time.perf_counter() - t0, head)

@@ -1,0 +1,237 @@
+r"""The bistatic-Doppler factor: one ``gtsam.CustomFactor`` per receiver and measurement.
+
+A Doppler measured by a CAF window of length ``T`` centred at ``t`` is the
+mean Doppler over the window, the chord of the bistatic path length between
+the target's positions at the window's ends
+(:func:`dtrack.backend.models.predict_doppler`):
+
+.. math::
+
+    e = h(q_a, q_b) - z, \qquad
+    h = -\frac{R(q_b) - R(q_a)}{\lambda T}, \qquad
+    q_a = p_a + \delta_a v_a, \quad q_b = p_b + \delta_b v_b
+
+with ``R(q) = rho(q - t) + rho(q - r)`` (:mod:`dtrack.geometry`), ``a``, ``b``
+the grid states nearest the window's start and end and ``delta`` the offsets
+from them (zero when the window ends fall on the grid).  The Jacobians are
+
+.. math::
+
+    \frac{\partial e}{\partial p_a} = +\frac{u_{tx}(q_a) + u_{rx}(q_a)}{\lambda T}, \quad
+    \frac{\partial e}{\partial v_a} = \delta_a \frac{\partial e}{\partial p_a}, \quad
+    \frac{\partial e}{\partial p_b} = -\frac{u_{tx}(q_b) + u_{rx}(q_b)}{\lambda T}, \quad
+    \frac{\partial e}{\partial v_b} = \delta_b \frac{\partial e}{\partial p_b}
+
+With ``T = 0`` the factor is the instantaneous Doppler of state ``a``,
+``h = -(u_tx + u_rx) . v_a / lam``, on keys ``P(a), V(a)``.
+
+Keys are ``P(a), [V(a)], [P(b)], [V(b)]``: a velocity whose offset is zero
+does not enter the residual and is left out, and ``a == b`` gives one
+position key whose Jacobian is the sum of both ends'.
+
+2-D (known altitude ``z0``): the variables are ``[x, y]``; positions are
+lifted to ``[x, y, z0]`` and velocities to ``[vx, vy, 0]``, and only the x, y
+columns of the Jacobians are kept (:func:`dtrack.geometry.planar`).
+
+A Jacobian of the wrong shape assigned to GTSAM's ``H`` crashes the process,
+so every assignment goes through :func:`guarded_jacobian`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import gtsam
+import numpy as np
+
+from dtrack import geometry
+from dtrack.backend.models import predict_doppler
+from factors.keys import P, V
+
+#: Robust losses understood by :func:`noise_model`.
+ROBUST_LOSSES = ("none", "huber", "cauchy")
+
+
+@dataclass(frozen=True)
+class DopplerGeometry:
+    """What one receiver's factor needs to know of the site.
+
+    Attributes
+    ----------
+    illuminator_m, receiver_m : ndarray, shape (3,)
+        ENU positions, m.
+    wavelength_m : float
+    window_s : float
+        CAF integration window, s (0: instantaneous Doppler).
+    altitude_m : float or None
+        Known target altitude (2-D variables) or ``None`` (3-D variables).
+    """
+
+    illuminator_m: np.ndarray
+    receiver_m: np.ndarray
+    wavelength_m: float
+    window_s: float
+    altitude_m: float | None = None
+
+    @property
+    def dim(self) -> int:
+        """Size of a position (and velocity) variable: 2 or 3."""
+        return 2 if self.altitude_m is not None else 3
+
+
+def guarded_jacobian(jacobian, rows: int, cols: int) -> np.ndarray:
+    """A Jacobian as GTSAM must receive it, or a Python exception.
+
+    GTSAM segfaults on a wrong shape; this turns that into a ``ValueError``
+    and returns a fresh C-contiguous float array of shape ``(rows, cols)``.
+    """
+    j = np.array(jacobian, dtype=float, order="C", copy=True)
+    if j.ndim == 1 and j.size == rows * cols:
+        j = j.reshape(rows, cols)
+    if j.shape != (rows, cols):
+        raise ValueError(f"Jacobian of shape {j.shape} where ({rows}, {cols}) is required")
+    if not np.all(np.isfinite(j)):
+        raise ValueError("Jacobian has non-finite entries")
+    return j
+
+
+def noise_model(sigma_hz: float, robust: str = "none", robust_k: float = 1.345):
+    """Noise model of one Doppler: isotropic ``sigma_hz``, optionally robust.
+
+    Parameters
+    ----------
+    sigma_hz : float
+        Standard deviation of the Doppler error, Hz.
+    robust : {"none", "huber", "cauchy"}
+        M-estimator against gross outliers.
+    robust_k : float
+        The loss's threshold in units of sigma (Huber 1.345, Cauchy 2.385 are
+        the 95 %-efficiency values).
+    """
+    base = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma_hz))
+    if robust == "none":
+        return base
+    if robust == "huber":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(robust_k), base)
+    if robust == "cauchy":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(robust_k), base)
+    raise ValueError(f"unknown robust loss {robust!r}; choose from {', '.join(ROBUST_LOSSES)}")
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Keys of a factor and which of them each model term feeds."""
+
+    keys: tuple
+    # Index into keys for p_start, v_start, p_end, v_end (-1: not a variable).
+    slot: tuple
+
+
+def _layout(start_index: int, end_index: int, start_offset_s: float, end_offset_s: float,
+            window_s: float) -> _Layout:
+    if window_s == 0:
+        return _Layout((P(start_index), V(start_index)), (0, 1, -1, -1))
+    keys = [P(start_index)]
+    slot = [0, -1, -1, -1]
+    if start_offset_s != 0:
+        keys.append(V(start_index))
+        slot[1] = len(keys) - 1
+    if end_index == start_index:
+        slot[2] = 0
+    else:
+        keys.append(P(end_index))
+        slot[2] = len(keys) - 1
+    if end_offset_s != 0:
+        if end_index == start_index and slot[1] >= 0:
+            slot[3] = slot[1]
+        else:
+            keys.append(V(end_index))
+            slot[3] = len(keys) - 1
+    return _Layout(tuple(keys), tuple(slot))
+
+
+def doppler_error(measured_hz: float, geom: DopplerGeometry, start_offset_s: float,
+                  end_offset_s: float, layout: _Layout, variables):
+    """Residual ``e = h - z`` and the Jacobian of ``e`` per key.
+
+    Parameters
+    ----------
+    variables : sequence of ndarray
+        The values of ``layout.keys`` in order (size ``geom.dim`` each).
+
+    Returns
+    -------
+    error : ndarray, shape (1,)
+    jacobians : list of ndarray, shape (1, dim), one per key
+    """
+    d = geom.dim
+    vals = [np.asarray(x, dtype=float) for x in variables]
+
+    def lifted(role):
+        i = layout.slot[role]
+        if i < 0:
+            return np.zeros(3)
+        x = vals[i]
+        if d == 2:
+            # positions (roles 0, 2) get the altitude, velocities (1, 3) zero climb
+            return geometry.lift_planar(x, geom.altitude_m) if role in (0, 2) else \
+                geometry.lift_planar_velocity(x)
+        return x
+
+    p_a, v_a, p_b, v_b = lifted(0), lifted(1), lifted(2), lifted(3)
+    if geom.window_s == 0:
+        p_b, v_b = p_a, v_a
+    h, terms = predict_doppler(p_a, v_a, p_b, v_b, start_offset_s, end_offset_s,
+                               geom.illuminator_m, geom.receiver_m, geom.wavelength_m, geom.window_s)
+    jac = [np.zeros(d) for _ in layout.keys]
+    for role, term in enumerate(terms):
+        i = layout.slot[role]
+        if i >= 0:
+            jac[i] = jac[i] + geometry.planar(term) if d == 2 else jac[i] + term
+    return np.array([float(h) - measured_hz]), [j.reshape(1, d) for j in jac]
+
+
+def _error_function(measured_hz, geom, start_offset_s, end_offset_s, layout, this, values, H):
+    d = geom.dim
+    variables = [values.atVector(k) for k in layout.keys]
+    error, jacobians = doppler_error(measured_hz, geom, start_offset_s, end_offset_s, layout,
+                                     variables)
+    if H is not None:
+        for i, j in enumerate(jacobians):
+            H[i] = guarded_jacobian(j, 1, d)
+    return error
+
+
+def doppler_factor(measured_hz: float, geom: DopplerGeometry, start_index: int, end_index: int,
+                   start_offset_s: float, end_offset_s: float, noise) -> gtsam.CustomFactor:
+    """The factor of one Doppler measurement (see the module doc).
+
+    Parameters
+    ----------
+    measured_hz : float
+        The measured window-mean Doppler ``z``, Hz.
+    geom : DopplerGeometry
+    start_index, end_index : int
+        Grid states nearest the window's start and end.
+    start_offset_s, end_offset_s : float
+        Window end minus its state's time, s.
+    noise : gtsam.noiseModel.Base
+        One-dimensional, from :func:`noise_model`.
+
+    Returns
+    -------
+    gtsam.CustomFactor
+        Keys ``P(a), [V(a)], [P(b)], [V(b)]``.
+    """
+    layout = _layout(int(start_index), int(end_index), float(start_offset_s), float(end_offset_s),
+                     float(geom.window_s))
+    fn = partial(_error_function, float(measured_hz), geom, float(start_offset_s),
+                 float(end_offset_s), layout)
+    return gtsam.CustomFactor(noise, list(layout.keys), fn)
+
+
+def factor_keys(start_index, end_index, start_offset_s, end_offset_s, window_s) -> tuple:
+    """The keys :func:`doppler_factor` gives a measurement, in order."""
+    return _layout(int(start_index), int(end_index), float(start_offset_s), float(end_offset_s),
+                   float(window_s)).keys

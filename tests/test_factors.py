@@ -1,0 +1,162 @@
+"""The bistatic-Doppler factor: residual against the model, Jacobians against
+numerical derivatives at awkward points, key layout, shape guard."""
+
+import gtsam
+import numpy as np
+import pytest
+
+from dtrack import geometry
+from dtrack.backend.models import predict_doppler
+from factors import P, V, DopplerGeometry, doppler_factor, guarded_jacobian, noise_model
+from factors.bistatic_doppler import factor_keys
+
+TX = np.array([-150.0, 130.0, 30.0])
+RX = np.array([-20.0, -12.0, 1.5])
+LAM = float(geometry.wavelength_m(1.85e9))
+
+
+def _values(states):
+    vals = gtsam.Values()
+    for key, x in states.items():
+        vals.insert(key, np.asarray(x, dtype=float))
+    return vals
+
+
+def _numerical_jacobian(factor, vals, key, dim, h=1e-6):
+    x0 = vals.atVector(key)
+    cols = []
+    for j in range(dim):
+        out = []
+        for s in (+1, -1):
+            v2 = gtsam.Values(vals)
+            x = x0.copy()
+            x[j] += s * h
+            v2.update(key, x)
+            out.append(factor.unwhitenedError(v2)[0])
+        cols.append((out[0] - out[1]) / (2 * h))
+    return np.array(cols)[None, :]
+
+
+def _check_jacobians(factor, vals, dim, rtol=1e-5, atol=1e-6):
+    lin = factor.linearize(vals)
+    keys = list(factor.keys())
+    sigma = 1.0  # unit noise in these tests: whitened == unwhitened
+    A = lin.jacobian()[0]
+    for i, key in enumerate(keys):
+        analytic = A[:, i * dim:(i + 1) * dim] * sigma
+        numeric = _numerical_jacobian(factor, vals, key, dim)
+        np.testing.assert_allclose(analytic, numeric, rtol=rtol, atol=atol * (1 + np.abs(numeric).max()))
+
+
+def _awkward_positions(rng, dim):
+    """Random points, one 2 cm from the receiver, one on the baseline, one far."""
+    pts = [rng.uniform(-30, 30, 3) + [0, 0, 10]]
+    pts.append(RX + np.array([0.02, -0.01, 0.005]))
+    pts.append(TX + 0.37 * (RX - TX))  # on the illuminator-receiver baseline
+    pts.append(np.array([400.0, -300.0, 50.0]))
+    if dim == 2:
+        return [p[:2] for p in pts]
+    return pts
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("offsets", [(0.0, 0.0), (0.013, -0.021)])
+def test_chord_factor_jacobians_match_numerical(dim, offsets):
+    rng = np.random.default_rng(7 + dim)
+    alt = RX[2] if dim == 2 else None  # 2-D at the receiver's height: the awkward plane
+    geom = DopplerGeometry(TX, RX, LAM, 0.5, alt)
+    for p in _awkward_positions(rng, dim):
+        for v in (rng.normal(0, 3, dim), np.zeros(dim)):
+            pb = p + 0.5 * v + rng.normal(0, 0.05, dim)
+            f = doppler_factor(3.0, geom, 4, 14, offsets[0], offsets[1], noise_model(1.0))
+            vals = _values({P(4): p, V(4): v, P(14): pb, V(14): v + 0.1})
+            _check_jacobians(f, vals, dim)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_instantaneous_factor_jacobians_match_numerical(dim):
+    rng = np.random.default_rng(3)
+    geom = DopplerGeometry(TX, RX, LAM, 0.0, 10.0 if dim == 2 else None)
+    for p in _awkward_positions(rng, dim):
+        for v in (rng.normal(0, 3, dim), np.zeros(dim)):
+            f = doppler_factor(-2.0, geom, 5, 5, 0.0, 0.0, noise_model(1.0))
+            assert list(f.keys()) == [P(5), V(5)]
+            _check_jacobians(f, _values({P(5): p, V(5): v}), dim)
+
+
+def test_same_state_at_both_ends_sums_jacobians():
+    """a == b with offsets: one P and one V key, derivative of the whole chord."""
+    geom = DopplerGeometry(TX, RX, LAM, 0.5, None)
+    f = doppler_factor(1.0, geom, 3, 3, -0.25, 0.25, noise_model(1.0))
+    assert list(f.keys()) == [P(3), V(3)]
+    vals = _values({P(3): np.array([1.0, 2.0, 10.0]), V(3): np.array([2.0, -1.0, 0.5])})
+    _check_jacobians(f, vals, 3)
+
+
+def test_keys_drop_velocities_with_zero_offsets():
+    assert factor_keys(2, 12, 0.0, 0.0, 0.5) == (P(2), P(12))
+    assert factor_keys(2, 12, 0.01, 0.0, 0.5) == (P(2), V(2), P(12))
+    assert factor_keys(2, 12, 0.0, 0.01, 0.5) == (P(2), P(12), V(12))
+    assert factor_keys(2, 12, 0.01, 0.01, 0.5) == (P(2), V(2), P(12), V(12))
+    assert factor_keys(2, 2, 0.0, 0.0, 0.0) == (P(2), V(2))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_residual_is_predict_doppler_minus_measurement(dim):
+    rng = np.random.default_rng(11)
+    alt = 12.0 if dim == 2 else None
+    geom = DopplerGeometry(TX, RX, LAM, 0.5, alt)
+    pa, pb = rng.normal(0, 10, dim), rng.normal(0, 10, dim)
+    va, vb = rng.normal(0, 2, dim), rng.normal(0, 2, dim)
+    f = doppler_factor(4.5, geom, 0, 10, 0.02, -0.03, noise_model(2.0))
+    vals = _values({P(0): pa, V(0): va, P(10): pb, V(10): vb})
+    lift = (lambda x: geometry.lift_planar(x, alt)) if dim == 2 else (lambda x: x)
+    liftv = geometry.lift_planar_velocity if dim == 2 else (lambda x: x)
+    h, _ = predict_doppler(lift(pa), liftv(va), lift(pb), liftv(vb), 0.02, -0.03, TX, RX, LAM, 0.5)
+    assert f.unwhitenedError(vals)[0] == pytest.approx(float(h) - 4.5, rel=1e-12)
+    # whitened error is 1/2 (e / sigma)^2
+    assert f.error(vals) == pytest.approx(0.5 * ((float(h) - 4.5) / 2.0) ** 2, rel=1e-12)
+
+
+def test_noise_free_chord_is_zero_on_a_straight_flight():
+    """A constant-velocity flight: the chord of R between window ends is exact."""
+    v = np.array([2.0, 1.0, 0.0])
+    p0 = np.array([5.0, -3.0, 10.0])
+    z = float(geometry.window_mean_doppler_hz(p0, p0 + 0.5 * v, TX, RX, LAM, 0.5))
+    geom = DopplerGeometry(TX, RX, LAM, 0.5, 10.0)
+    f = doppler_factor(z, geom, 0, 10, 0.0, 0.0, noise_model(1.0))
+    vals = _values({P(0): p0[:2], P(10): (p0 + 0.5 * v)[:2]})
+    assert abs(f.unwhitenedError(vals)[0]) < 1e-9
+
+
+def test_robust_loss_matches_gtsam_m_estimators():
+    geom = DopplerGeometry(TX, RX, LAM, 0.5, 10.0)
+    vals = _values({P(0): np.array([1.0, 2.0]), P(10): np.array([1.5, 2.5])})
+    plain = doppler_factor(0.0, geom, 0, 10, 0.0, 0.0, noise_model(1.0))
+    e = plain.unwhitenedError(vals)[0]
+    assert abs(e) > 3  # beyond the thresholds below
+    hub = doppler_factor(0.0, geom, 0, 10, 0.0, 0.0, noise_model(1.0, "huber", 1.345))
+    assert hub.error(vals) == pytest.approx(1.345 * abs(e) - 0.5 * 1.345**2, rel=1e-9)
+    cau = doppler_factor(0.0, geom, 0, 10, 0.0, 0.0, noise_model(1.0, "cauchy", 2.0))
+    assert cau.error(vals) == pytest.approx(0.5 * 4.0 * np.log(1 + e**2 / 4.0), rel=1e-9)
+    with pytest.raises(ValueError):
+        noise_model(1.0, "tukey-ish")
+
+
+def test_guarded_jacobian_refuses_wrong_shapes():
+    assert guarded_jacobian([[1.0, 2.0]], 1, 2).shape == (1, 2)
+    assert guarded_jacobian(np.array([1.0, 2.0, 3.0]), 1, 3).shape == (1, 3)
+    for bad in (np.zeros((2, 1)), np.zeros((1, 3)), np.zeros(4)):
+        with pytest.raises(ValueError):
+            guarded_jacobian(bad, 1, 2)
+    with pytest.raises(ValueError):
+        guarded_jacobian([[np.nan, 1.0]], 1, 2)
+
+
+def test_factor_rejects_wrong_variable_size_without_crashing():
+    """A 3-D value where the factor expects 2-D: a Python error, not a segfault."""
+    geom = DopplerGeometry(TX, RX, LAM, 0.5, 10.0)
+    f = doppler_factor(0.0, geom, 0, 10, 0.0, 0.0, noise_model(1.0))
+    vals = _values({P(0): np.array([1.0, 2.0, 3.0]), P(10): np.array([1.5, 2.5, 3.0])})
+    with pytest.raises(Exception):
+        f.linearize(vals)
