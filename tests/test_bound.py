@@ -221,3 +221,26 @@ def test_distant_nodes_make_position_unobservable():
     assert not b.smoothing_informed.any()
     # The position variance is the prior's, propagated: about (1 km)^2.
     assert np.all(np.diagonal(b.smoothing_cov_m2, axis1=1, axis2=2) > 0.5e6)
+
+
+def test_straight_passes_match_single_case_bound():
+    """Many passes in one solve equal each pass's own cramer_rao_bound."""
+    from dtrack.backend.bound import straight_pass_bound
+    from dtrack.sim import make_site
+    from dtrack.sim.doppler import measurement_times_s
+
+    site = make_site("paper", 10.0)
+    motion = ConstantVelocity(1.0)
+    centres = np.array([[0.0, 0.0], [12.0, -7.0], [-15.0, 9.0]])
+    vels = np.array([[3.0, 0.0], [0.0, 2.0], [-1.5, 1.5]])
+    covs = straight_pass_bound(site, centres, vels, noise_hz=1.0, window_s=0.5, hop_s=0.05,
+                               motion=motion, duration_s=6.0)
+    t_meas = measurement_times_s(6.0, 0.5, 0.05)
+    ids = np.array(site.receiver_ids)
+    m = DopplerMeasurements(np.repeat(t_meas, 3), np.tile(ids, len(t_meas)), np.zeros(3 * len(t_meas)))
+    for c, v, cov in zip(centres, vels, covs):
+        tt = np.arange(-0.5, 6.5, 0.05)
+        truth = Truth(tt, c + (tt[:, None] - 3.0) * v)
+        b = cramer_rao_bound(site, m, truth, noise_hz=1.0, window_s=0.5, motion=motion, filtering=False)
+        k = int(np.argmin(np.abs(b.t_s - 3.0)))
+        np.testing.assert_allclose(cov, b.smoothing_cov_m2[k], rtol=1e-6)

@@ -211,11 +211,13 @@ def block_tridiagonal_inverse_diagonal(diag, upper):
     w = np.empty_like(upper)
     current = diag[0]
     for i in range(n):
-        factor = cho_factor(current)
-        d_inv[i] = cho_solve(factor, np.eye(current.shape[0]))
+        # LU inverse of a small block: as accurate as Cholesky here and
+        # without SciPy's per-call overhead, which dominates at this size.
+        d_inv[i] = np.linalg.inv(current)
         if i < n - 1:
-            w[i] = cho_solve(factor, upper[i])
+            w[i] = d_inv[i] @ upper[i]
             current = diag[i + 1] - upper[i].T @ w[i]
+            current = 0.5 * (current + current.T)
     out = np.empty_like(diag)
     out[-1] = d_inv[-1]
     for i in range(n - 2, -1, -1):
@@ -228,28 +230,39 @@ def _add_pairs(diag, upper, s, m, i, j, c):
     """Add contributions ``c[r]`` (m x m) at state pairs (i[r], j[r]), i <= j,
     and their transposes, into the super-block storage."""
     bi, bj = i // s, j // s
-    li, lj = (i % s) * m, (j % s) * m
-    ar = np.arange(m)
-    rows_i = (li[:, None, None] + ar[None, :, None])
-    cols_j = (lj[:, None, None] + ar[None, None, :])
-    same = bi == bj
-    if np.any(same):
-        sel = np.flatnonzero(same)
-        blk = bi[sel][:, None, None]
-        np.add.at(diag, (blk, rows_i[sel], cols_j[sel]), c[sel])
-        off = sel[i[sel] != j[sel]]
-        if off.size:
-            rows_j = (lj[off, None, None] + ar[None, :, None])
-            cols_i = (li[off, None, None] + ar[None, None, :])
-            np.add.at(diag, (bi[off][:, None, None], rows_j, cols_i), np.transpose(c[off], (0, 2, 1)))
-    nxt = np.flatnonzero(bj == bi + 1)
-    if nxt.size:
-        np.add.at(upper, (bi[nxt][:, None, None], rows_i[nxt], cols_j[nxt]), c[nxt])
     if np.any(bj > bi + 1) or np.any(bj < bi):
         raise AssertionError("super-block smaller than the span of a factor")
+    size = s * m
+    ar = np.arange(m)
+    rows_i = ((i % s) * m)[:, None, None] + ar[None, :, None]
+    cols_j = ((j % s) * m)[:, None, None] + ar[None, None, :]
+    c = np.broadcast_to(c, (len(i), m, m))
+
+    def accumulate(target, block, rows, cols, values):
+        # bincount on flat indices: a summing scatter much faster than add.at.
+        flat = (block[:, None, None] * size + rows) * size + cols
+        target += np.bincount(flat.ravel(), values.ravel(), minlength=target.size).reshape(target.shape)
+
+    same = bi == bj
+    if np.any(same):
+        accumulate(diag, bi[same], rows_i[same], cols_j[same], c[same])
+        off = same & (i != j)
+        if np.any(off):
+            rows_j = ((j[off] % s) * m)[:, None, None] + ar[None, :, None]
+            cols_i = ((i[off] % s) * m)[:, None, None] + ar[None, None, :]
+            accumulate(diag, bi[off], rows_j, cols_i, np.transpose(c[off], (0, 2, 1)))
+    nxt = bj == bi + 1
+    if np.any(nxt):
+        accumulate(upper, bi[nxt], rows_i[nxt], cols_j[nxt], c[nxt])
 
 
-def _smoothing(n, d, a, b, h_start, h_end, noise_hz, motion_blocks, prior):
+def _smoothing(n, d, a, b, h_start, h_end, noise_hz, motion_blocks, prior, chain_starts=(0,)):
+    """Position blocks of ``J^{-1}`` for ``n`` states (all data).
+
+    ``chain_starts`` lists the states that begin an independent trajectory
+    (no motion factor from the state before, the diffuse prior on it), so
+    many short trajectories go through one block-tridiagonal pass.
+    """
     m = 2 * d
     s = max(1, int(np.max(b - a)) if len(a) else 1)
     nb = -(-n // s)
@@ -270,18 +283,21 @@ def _smoothing(n, d, a, b, h_start, h_end, noise_hz, motion_blocks, prior):
         _add_pairs(diag, upper, s, m, b[o], b[o], bb)
         _add_pairs(diag, upper, s, m, a[o], b[o], ab)
     kk, kl, ll = motion_blocks
-    k = np.arange(n_pad - 1)
-    _add_pairs(diag, upper, s, m, k, k, np.broadcast_to(kk, (len(k), m, m)).copy())
-    _add_pairs(diag, upper, s, m, k + 1, k + 1, np.broadcast_to(ll, (len(k), m, m)).copy())
-    _add_pairs(diag, upper, s, m, k, k + 1, np.broadcast_to(kl, (len(k), m, m)).copy())
-    diag[0, :m, :m] += prior
+    starts = np.asarray(chain_starts, dtype=int)
+    linked = np.ones(n_pad - 1, dtype=bool)
+    linked[starts[starts > 0] - 1] = False
+    k = np.flatnonzero(linked)
+    _add_pairs(diag, upper, s, m, k, k, kk)
+    _add_pairs(diag, upper, s, m, k + 1, k + 1, ll)
+    _add_pairs(diag, upper, s, m, k, k + 1, kl)
+    _add_pairs(diag, upper, s, m, starts, starts, prior)
     inv = block_tridiagonal_inverse_diagonal(diag, upper)
     # State j sits in block j // s at offset (j % s) m; keep its position part.
     j = np.arange(n)
-    blocks = inv[j // s]
     off = (j % s) * m
     ar = np.arange(d)
-    return blocks[j[:, None, None], off[:, None, None] + ar[None, :, None], off[:, None, None] + ar[None, None, :]]
+    return inv[(j // s)[:, None, None], off[:, None, None] + ar[None, :, None],
+               off[:, None, None] + ar[None, None, :]]
 
 
 def _filtering(n, d, t_grid, t_meas, a, b, h_start, h_end, noise_hz, motion_blocks, prior):
@@ -405,3 +421,66 @@ def cramer_rao_bound(site, measurements: DopplerMeasurements, truth: Truth, *, n
 
     return Bound(t_grid, smooth, filt, informed(smooth), informed(filt), float(prior_position_std_m),
                  float(prior_velocity_std_mps), float(noise_hz), float(window_s), float(grid.step_s))
+
+
+def straight_pass_bound(site, centre_m, velocity_mps, *, noise_hz: float, window_s: float,
+                        hop_s: float, motion: ConstantVelocity, duration_s: float,
+                        prior_position_std_m: float = DIFFUSE_POSITION_STD_M,
+                        prior_velocity_std_mps: float = DIFFUSE_VELOCITY_STD_MPS) -> np.ndarray:
+    """Smoothing bound at the midpoint of many straight constant-velocity passes.
+
+    Each pass lasts ``duration_s``, runs through ``centre_m`` at its midpoint
+    with ``velocity_mps`` and is measured by every receiver every ``hop_s``
+    (windows of ``window_s``), as :func:`cramer_rao_bound` would see it; the
+    passes are independent trajectories solved in one block-tridiagonal
+    pass.  This is what the layout planner maps.
+
+    Parameters
+    ----------
+    site : Site
+    centre_m : array_like, shape (N, d)
+        Midpoints (x, y for a planar site, x, y, z otherwise), m.
+    velocity_mps : array_like, shape (N, d)
+    noise_hz, window_s, hop_s, motion, duration_s :
+        As for :func:`cramer_rao_bound`; ``hop_s`` is the measurement (and
+        state) spacing.
+
+    Returns
+    -------
+    ndarray, shape (N, d, d)
+        Position bound at each pass's midpoint, m^2.
+    """
+    d = 2 if site.is_planar else 3
+    centre = np.atleast_2d(np.asarray(centre_m, dtype=float))
+    vel = np.atleast_2d(np.asarray(velocity_mps, dtype=float))
+    n_pass = len(centre)
+    from dtrack.sim.doppler import measurement_times_s
+
+    t_meas = measurement_times_s(duration_s, window_s, hop_s)
+    grid = make_state_grid(t_meas, window_s, hop_s)
+    lay = layout_windows(grid, t_meas, window_s)
+    n = grid.n
+    mid = 0.5 * (grid.t_s[0] + grid.t_s[-1])
+    tau = grid.t_s - mid
+    pos = centre[:, None, :] + tau[None, :, None] * vel[:, None, :]
+    v_all = np.broadcast_to(vel[:, None, :], pos.shape)
+    if d == 2:
+        pos = lift_planar(pos, site.target_altitude_m)
+        v_all = np.concatenate([v_all, np.zeros(v_all.shape[:-1] + (1,))], axis=-1)
+    rx, tx, lam = site.receiver_arrays()
+    a, b = lay.start_index, lay.end_index
+    sel = (slice(None), slice(None), None)
+    _, (jpa, jva, jpb, jvb) = predict_doppler(
+        pos[:, a][sel], v_all[:, a][sel], pos[:, b][sel], v_all[:, b][sel],
+        lay.start_offset_s[None, :, None], lay.end_offset_s[None, :, None], tx, rx, lam, window_s)
+    h_start = np.concatenate([jpa[..., :d], jva[..., :d]], axis=-1).reshape(-1, 2 * d)
+    h_end = np.concatenate([jpb[..., :d], jvb[..., :d]], axis=-1).reshape(-1, 2 * d)
+    offset = (n * np.arange(n_pass))[:, None, None]
+    shape = (n_pass, len(t_meas), len(rx))
+    a_all = np.broadcast_to(a[None, :, None] + offset, shape).ravel()
+    b_all = np.broadcast_to(b[None, :, None] + offset, shape).ravel()
+    prior = np.diag(np.r_[np.full(d, prior_position_std_m**-2.0), np.full(d, prior_velocity_std_mps**-2.0)])
+    cov = _smoothing(n * n_pass, d, a_all, b_all, h_start, h_end, noise_hz,
+                     motion_information(motion, hop_s, d), prior, chain_starts=n * np.arange(n_pass))
+    k_mid = int(np.argmin(np.abs(tau)))
+    return cov[n * np.arange(n_pass) + k_mid]
