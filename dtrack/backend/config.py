@@ -54,6 +54,14 @@ class BackendConfig:
         Candidates the initialiser refines.
     init_horizon_s : float
         Seconds of data the initialiser scores candidates on (batch mode).
+    hypothesis_delta : float
+        Online start-up: other local minima whose cost is within this of the
+        best stay alive as hypotheses (cost units: half a chi-square).
+    recheck_s : float
+        Online: while several hypotheses live, re-solve each on all data
+        every this many seconds; the lowest cost drives the smoother.
+    recheck_until_s : float
+        Online: stop re-checking hypotheses this long after the start-up.
     max_iterations : int
         Levenberg-Marquardt iteration limit.
     chi2_confidence : float
@@ -73,6 +81,9 @@ class BackendConfig:
     init_margin_m: float = 20.0
     init_keep: int = 6
     init_horizon_s: float = 6.0
+    hypothesis_delta: float = 15.0
+    recheck_s: float = 1.0
+    recheck_until_s: float = 60.0
     max_iterations: int = 50
     chi2_confidence: float = 0.999
 
@@ -87,10 +98,11 @@ class BackendConfig:
         if self.robust not in ROBUST_LOSSES:
             bad("robust", f"expected one of {', '.join(ROBUST_LOSSES)}, got {self.robust!r}")
         for name in ("noise_hz", "accel_psd_m2ps3", "robust_k", "lag_s", "init_grid_m",
-                     "init_horizon_s"):
+                     "init_horizon_s", "recheck_s"):
             if not getattr(self, name) > 0:
                 bad(name, f"expected a positive number, got {getattr(self, name)}")
-        for name in ("window_s", "startup_s", "init_margin_m"):
+        for name in ("window_s", "startup_s", "init_margin_m", "hypothesis_delta",
+                     "recheck_until_s"):
             if not getattr(self, name) >= 0:
                 bad(name, f"expected a number >= 0, got {getattr(self, name)}")
         if self.init_keep < 1:

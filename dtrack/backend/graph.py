@@ -155,7 +155,7 @@ class Problem:
 
     def motion_factor(self, k: int):
         """GTSAM's WNOA link between states ``k`` and ``k + 1``."""
-        t0 = float(self.grid.t_s[k])
+        t0 = float(self.grid.t0_s + k * self.grid.step_s)
         q = np.full(self.dim, self.motion.accel_psd_m2ps3)
         cls = gtsam.WnoaMotionFactorPoint2 if self.dim == 2 else gtsam.WnoaMotionFactorPoint3
         return cls(gtsam.StateData(P(k), V(k), t0),

@@ -37,6 +37,10 @@ from dtrack.backend.graph import Problem
 #: so a gross outlier cannot dominate a candidate's score.
 SCORE_CLIP = 25.0
 
+#: Two refined solutions whose positions differ by less than this everywhere
+#: are the same local minimum, m.
+MINIMUM_SEPARATION_M = 1.0
+
 
 def search_region(site, dim: int, margin_m: float):
     """Bounding box ``(lo, hi)`` of the candidate start positions, m.
@@ -230,10 +234,13 @@ class InitResult:
     region_hi_m: np.ndarray
     elapsed_s: float
     problem: Problem
+    #: Distinct local minima found, best first: list of (x (h, 2 d), cost).
+    minima: list = None
 
     def to_dict(self):
         d = self.problem.dim
         return {"horizon_s": self.horizon_s, "candidates": self.candidates,
+                "distinct_minima": [float(c) for _, c in (self.minima or [])],
                 "region_lo_m": self.region_lo_m.tolist(), "region_hi_m": self.region_hi_m.tolist(),
                 "start_m": self.x[0, :d].tolist(), "cost": self.cost, "test": self.test.to_dict(),
                 "refined": self.refined, "elapsed_s": self.elapsed_s}
@@ -250,13 +257,20 @@ def initialise(problem: Problem, horizon_s: float | None = None) -> InitResult:
     x_all, score = dead_reckon(head, starts)
     chosen = _distinct_best(x_all[:, 0, :problem.dim], score, cfg.init_keep, 2.5 * cfg.init_grid_m)
     refined = []
-    best = None
+    sols = []
     for i in chosen:
         sol = levenberg_marquardt(head, x_all[i], max_iterations=cfg.max_iterations)
         refined.append({"start_m": x_all[i, 0, :problem.dim].tolist(), "score": float(score[i]),
                         "cost": sol.cost, "iterations": sol.iterations})
-        if best is None or sol.cost < best.cost:
-            best = sol
+        sols.append(sol)
+    sols.sort(key=lambda s: s.cost)
+    best = sols[0]
+    minima = []
+    for sol in sols:
+        # two starts that converged to the same trajectory are one minimum
+        if all(np.abs(sol.x[:, :problem.dim] - x[:, :problem.dim]).max() > MINIMUM_SEPARATION_M
+               for x, _ in minima):
+            minima.append((sol.x, sol.cost))
     test = chi_square_test(head, best.cost, cfg.chi2_confidence)
     return InitResult(best.x, best.cost, test, float(head.t_s.max() - head.t_s.min()),
-                      len(starts), refined, lo, hi, time.perf_counter() - t0, head)
+                      len(starts), refined, lo, hi, time.perf_counter() - t0, head, minima)

@@ -1,0 +1,459 @@
+r"""Online tracking: causal estimates instant by instant, then the smoothed track.
+
+The tracker consumes an iterator of per-instant measurement batches
+(:class:`MeasurementBatch`: the Dopplers of all receivers stamped at one
+instant), as a live front end delivers them, so any Doppler source can feed it
+(``dopplers.csv`` through :func:`batches_from_measurements`, or a front end's
+hop-by-hop stream).
+
+1. Start-up: the first ``startup_s`` seconds of batches are buffered; the
+   global initialiser (:mod:`dtrack.backend.initialiser`) solves them.
+2. The solved buffer seeds a ``gtsam.IncrementalFixedLagSmoother`` (iSAM2
+   over the last ``lag_s`` seconds, older states marginalised), with a weak
+   prior on the first state (:data:`SEED_PRIOR_STD`) only so that the first
+   linear systems are never singular.
+3. Each later batch stamped ``t`` adds the states up to its windows' end
+   ``t + T/2`` (predicted at constant velocity), their motion links and its
+   Doppler factors, updates the smoother, and emits the estimate and
+   covariance of the state at ``t``: it uses exactly the Dopplers stamped at
+   or before ``t``, the information of the filtering bound.  The emission
+   latency is measured per step.
+4. A failed update (an exception or a non-finite estimate) must not lose the
+   track: the smoother is rebuilt from a batch solve of the recent
+   measurements, started from the last good estimates.
+5. At the end, the whole smoothed track: Levenberg-Marquardt on the full graph
+   from the online estimates, covariances from ``gtsam.Marginals``
+   (:mod:`dtrack.backend.batch`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Iterable, Iterator
+
+import gtsam
+import numpy as np
+
+from dtrack.backend.batch import levenberg_marquardt, solve_batch
+from dtrack.backend.config import BackendConfig
+from dtrack.backend.graph import Problem, build_problem
+from dtrack.backend.initialiser import InitResult, extend_by_dead_reckoning, initialise
+from dtrack.backend.models import StateGrid, infer_step_s, layout_windows
+from dtrack.errors import UnobservableError
+from dtrack.io.site import Site
+from dtrack.io.tables import DopplerMeasurements
+from factors import P, V
+
+#: Standard deviations (position m, velocity m/s) of the weak prior that seeds
+#: the smoother on its first state; weak next to what a start-up of Dopplers
+#: gives (decimetres), so it does not shape the estimates.
+SEED_PRIOR_STD = (10.0, 10.0)
+
+
+@dataclass
+class MeasurementBatch:
+    """The Dopplers of one instant.
+
+    Attributes
+    ----------
+    t_s : float
+        The instant (centre of the integration windows), s.
+    receiver : sequence of str
+        Receiver ids.
+    doppler_hz : ndarray
+    snr_db : ndarray or None
+    """
+
+    t_s: float
+    receiver: list
+    doppler_hz: np.ndarray
+    snr_db: np.ndarray | None = None
+
+
+def batches_from_measurements(measurements: DopplerMeasurements) -> Iterator[MeasurementBatch]:
+    """Group a measurement table into per-instant batches, in time order."""
+    t = measurements.t_s
+    if len(t) == 0:
+        return
+    # measurements are sorted by time; split where the stamp changes
+    edges = np.flatnonzero(np.diff(t) > 1e-9) + 1
+    for lo, hi in zip(np.r_[0, edges], np.r_[edges, len(t)]):
+        yield MeasurementBatch(float(t[lo]), list(measurements.receiver[lo:hi]),
+                               measurements.doppler_hz[lo:hi].copy(),
+                               None if measurements.snr_db is None else measurements.snr_db[lo:hi].copy())
+
+
+def _concat(batches) -> DopplerMeasurements:
+    t = np.concatenate([np.full(len(b.doppler_hz), b.t_s) for b in batches])
+    rx = np.concatenate([np.asarray(b.receiver, dtype=str) for b in batches])
+    f = np.concatenate([b.doppler_hz for b in batches])
+    return DopplerMeasurements(t, rx, f)
+
+
+@dataclass
+class OnlineResult:
+    """Everything the online tracker produced.
+
+    Attributes
+    ----------
+    t_s, position_m, velocity_mps, covariance_m2, latency_ms : ndarray
+        The causal estimates as emitted (one per instant after start-up).
+    startup_s : float
+        Seconds of data buffered before the first causal estimate.
+    init : InitResult
+    rebuilds : list of dict
+        Failed updates and how the track was recovered.
+    problem : Problem
+        The whole case's problem (for the final smoothing).
+    x_online : ndarray (n, 2 d)
+        Last online estimate of every state (when it left the lag or at the end).
+    """
+
+    t_s: np.ndarray
+    position_m: np.ndarray
+    velocity_mps: np.ndarray
+    covariance_m2: np.ndarray
+    latency_ms: np.ndarray
+    startup_s: float
+    init: InitResult
+    rebuilds: list
+    problem: Problem
+    x_online: np.ndarray
+    first_causal_s: float = float("nan")
+
+
+class OnlineTracker:
+    """Fixed-lag smoothing instant by instant (see the module doc).
+
+    Parameters
+    ----------
+    site : Site
+    config : BackendConfig
+    fail_hook : callable, optional
+        Called with the step number before each smoother update; raising from
+        it simulates a failed update (tests).
+    """
+
+    def __init__(self, site: Site, config: BackendConfig, fail_hook=None):
+        self.site = site
+        self.config = config
+        self.fail_hook = fail_hook
+        self._buffer: list[MeasurementBatch] = []
+        self.problem: Problem | None = None
+        self._rows: list[MeasurementBatch] = []  # every batch, for the final graph
+        self.emitted = {"t_s": [], "p": [], "v": [], "cov": [], "latency_ms": []}
+        self.rebuilds: list[dict] = []
+        self.init: InitResult | None = None
+        self._x = None           # latest estimate of every state, (n, 2d), grows
+        self._n_added = 0        # states in the smoother so far
+        self._step = 0
+        self.startup_s = float("nan")
+
+    # ------------------------------------------------------------ plumbing
+
+    def _grid_index(self, t_s: float) -> int:
+        return int(np.rint((t_s - self.grid.t0_s) / self.grid.step_s))
+
+    def _isam_params(self):
+        p = gtsam.ISAM2Params()
+        p.setRelinearizeThreshold(0.01)
+        p.relinearizeSkip = 1
+        return p
+
+    def _timestamps(self, ks):
+        m = gtsam.FixedLagSmootherKeyTimestampMap()
+        for k in ks:
+            t = float(self.grid.t0_s + k * self.grid.step_s)
+            m.insert((P(k), t))
+            m.insert((V(k), t))
+        return m
+
+    def _problem_of(self, batches) -> Problem:
+        pr = build_problem(self.site, _concat(batches), self.config, step_s=self.grid.step_s)
+        # keep the tracker's grid origin so state indices agree across problems
+        shift = int(np.rint((pr.grid.t0_s - self.grid.t0_s) / self.grid.step_s))
+        if shift != 0:
+            raise AssertionError("grid origin moved")  # pragma: no cover
+        return pr
+
+    def _ensure_x(self, n):
+        if self._x.shape[0] < n:
+            extra = np.full((n - self._x.shape[0], self._x.shape[1]), np.nan)
+            self._x = np.vstack([self._x, extra])
+
+    # ------------------------------------------------------------ start-up
+
+    def _start(self):
+        buf = self._buffer
+        meas = _concat(buf)
+        if len(np.unique(meas.t_s)) < 2:
+            raise UnobservableError("start-up buffer holds fewer than two instants")
+        step = infer_step_s(meas.t_s)
+        head = build_problem(self.site, meas, self.config, step_s=step)
+        self.grid = head.grid
+        self.dim = head.dim
+        self.init = initialise(head, horizon_s=np.inf)
+        x = self.init.x
+        self._x = x.copy()
+        self._seed_smoother(head, x, first_state=0)
+        self._rows.extend(buf)
+        self.startup_s = float(buf[-1].t_s - buf[0].t_s)
+        self._buffer = []
+        best = self.init.cost
+        self._hyps = [{"x": xm, "cost": c} for xm, c in (self.init.minima or [(x, best)])
+                      if c <= best + self.config.hypothesis_delta]
+        self._active = 0
+        self._t_started = float(buf[-1].t_s)
+        self._last_check = self._t_started
+        # the first causal estimate: the newest buffered instant, from the batch solve
+        self._emit_from_smoother(buf[-1].t_s, latency_ms=np.nan)
+
+    def _seed_smoother(self, problem: Problem, x, first_state: int, prior=None):
+        """A fresh smoother holding ``problem``'s graph from ``first_state`` on."""
+        d = self.dim
+        self.smoother = gtsam.IncrementalFixedLagSmoother(self.config.lag_s, self._isam_params())
+        n = problem.n_states
+        ks = range(first_state, n)
+        g = gtsam.NonlinearFactorGraph()
+        lay = problem.layout
+        for i in range(problem.n_measurements):
+            if lay.start_index[i] >= first_state:
+                g.add(problem.doppler_factor(i))
+        for k in list(ks)[:-1]:
+            g.add(problem.motion_factor(k))
+        if prior is None:
+            sp_, sv = SEED_PRIOR_STD
+            prior = (x[first_state], np.diag(np.r_[np.full(d, sp_**2), np.full(d, sv**2)]))
+        mean, cov = prior
+        pn = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov[:d, :d], dtype=float))
+        vn = gtsam.noiseModel.Gaussian.Covariance(np.asarray(cov[d:, d:], dtype=float))
+        g.add(gtsam.PriorFactorVector(P(first_state), np.asarray(mean[:d], dtype=float), pn))
+        g.add(gtsam.PriorFactorVector(V(first_state), np.asarray(mean[d:], dtype=float), vn))
+        vals = gtsam.Values()
+        for k in ks:
+            vals.insert(P(k), np.array(x[k, :d]))
+            vals.insert(V(k), np.array(x[k, d:]))
+        self.smoother.update(g, vals, self._timestamps(ks))
+        self._n_added = n
+        self._window_first = first_state
+
+    # ------------------------------------------------------------ stepping
+
+    def _emit_from_smoother(self, t_s, latency_ms):
+        k = min(self._grid_index(t_s), self._n_added - 1)
+        d = self.dim
+        p = self.smoother.calculateEstimateVector(P(k))
+        v = self.smoother.calculateEstimateVector(V(k))
+        cov = self.smoother.marginalCovariance(P(k))
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(cov))):
+            raise RuntimeError("non-finite estimate")
+        self.emitted["t_s"].append(float(self.grid.t0_s + k * self.grid.step_s))
+        self.emitted["p"].append(np.array(p[:d]))
+        self.emitted["v"].append(np.array(v[:d]))
+        self.emitted["cov"].append(np.array(cov[:d, :d]))
+        self.emitted["latency_ms"].append(latency_ms)
+
+    def _record_window(self):
+        """Copy the smoother's current estimates of the states it still holds."""
+        est = self.smoother.calculateEstimate()
+        d = self.dim
+        for k in range(self._window_first, self._n_added):
+            if est.exists(P(k)):
+                self._x[k, :d] = est.atVector(P(k))
+                self._x[k, d:] = est.atVector(V(k))
+            else:
+                self._window_first = k + 1
+
+    def push(self, batch: MeasurementBatch):
+        """Consume one instant's Dopplers; return after emitting its estimate."""
+        if self.problem is None and self.init is None:
+            if self._buffer and batch.t_s - self._buffer[0].t_s >= self.config.startup_s:
+                self._buffer.append(batch)
+                self._start()
+                return
+            self._buffer.append(batch)
+            return
+        t0 = time.perf_counter()
+        self._rows.append(batch)
+        self._step += 1
+        try:
+            self._update(batch)
+            self._maybe_recheck(batch.t_s)
+            self._emit_from_smoother(batch.t_s, (time.perf_counter() - t0) * 1e3)
+        except Exception as exc:  # noqa: BLE001 - any GTSAM failure: recover the track
+            self._recover(batch, exc)
+            self._emit_from_smoother(batch.t_s, (time.perf_counter() - t0) * 1e3)
+
+    def _update(self, batch: MeasurementBatch):
+        cfg, d = self.config, self.dim
+        half = cfg.window_s / 2
+        k_new = self._grid_index(batch.t_s + half)
+        n_old = self._n_added
+        g = gtsam.NonlinearFactorGraph()
+        vals = gtsam.Values()
+        new_states = range(n_old, k_new + 1)
+        self._ensure_x(k_new + 1)
+        if len(new_states):
+            last_p = self.smoother.calculateEstimateVector(P(n_old - 1))
+            last_v = self.smoother.calculateEstimateVector(V(n_old - 1))
+            for j, k in enumerate(new_states, start=1):
+                vals.insert(P(k), np.array(last_p + j * self.grid.step_s * last_v))
+                vals.insert(V(k), np.array(last_v))
+                g.add(self._motion(k - 1))
+        for f in self._factors_of(batch):
+            g.add(f)
+        if self.fail_hook is not None:
+            self.fail_hook(self._step)
+        self.smoother.update(g, vals, self._timestamps(new_states))
+        self._n_added = max(n_old, k_new + 1)
+        self._record_window()
+
+    def _maybe_recheck(self, t_s: float):
+        """Re-solve the live start-up hypotheses on all data; follow the best."""
+        cfg = self.config
+        if len(self._hyps) < 2 or t_s - self._last_check < cfg.recheck_s:
+            return
+        if t_s - self._t_started > cfg.recheck_until_s:
+            self._hyps = [self._hyps[self._active]]
+            self._active = 0
+            return
+        self._last_check = t_s
+        full = self._problem_of(self._rows)
+        n = full.n_states
+        self._ensure_x(n)
+        for i, h in enumerate(self._hyps):
+            x0 = self._x[:n].copy() if i == self._active else extend_by_dead_reckoning(full, h["x"])
+            sol = levenberg_marquardt(full, x0, max_iterations=cfg.max_iterations)
+            h["x"], h["cost"] = sol.x, sol.cost
+        best = min(range(len(self._hyps)), key=lambda i: self._hyps[i]["cost"])
+        floor = self._hyps[best]["cost"]
+        switched = best != self._active
+        if switched:
+            x = self._hyps[best]["x"]
+            self._x[:n] = x
+            self._seed_smoother(full, x, first_state=0)
+            self._record_window()
+            self.rebuilds.append({"t_s": float(t_s), "error": "start-up hypothesis switch",
+                                  "window_start_s": float(self.grid.t0_s), "cost": floor})
+        keep = [i for i, h in enumerate(self._hyps) if h["cost"] <= floor + cfg.hypothesis_delta]
+        self._hyps = [self._hyps[i] for i in keep]
+        self._active = keep.index(best)
+
+    def _motion(self, k):
+        return self._motion_problem().motion_factor(k)
+
+    def _motion_problem(self):
+        if not hasattr(self, "_mp"):
+            pr = build_problem(self.site, _concat(self._rows[:1] or [self._buffer[0]]),
+                               self.config, step_s=self.grid.step_s)
+            pr.grid = StateGrid(self.grid.t0_s, self.grid.step_s, 1)
+            self._mp = pr
+        return self._mp
+
+    def _factors_of(self, batch):
+        mp = self._motion_problem()
+        meas = DopplerMeasurements(np.full(len(batch.doppler_hz), batch.t_s), batch.receiver,
+                                   batch.doppler_hz)
+        layout = layout_windows(StateGrid(self.grid.t0_s, self.grid.step_s, 1 << 40), meas.t_s,
+                                self.config.window_s)
+        rx_i = meas.receiver_indices(self.site.receiver_ids)
+        rx, tx, lam = self.site.receiver_arrays()
+        view = Problem(self.site, self.dim, self.grid, layout, meas.t_s, meas.doppler_hz,
+                       np.full(len(meas), mp.sigma_hz[0]), rx_i, tx[rx_i], rx[rx_i], lam[rx_i],
+                       mp.motion, self.config)
+        return [view.doppler_factor(i) for i in range(len(meas))]
+
+    def _recover(self, batch: MeasurementBatch, exc: Exception):
+        """Rebuild the smoother from a batch solve of the recent Dopplers."""
+        t_end = batch.t_s
+        span = max(self.config.lag_s, self.config.startup_s)
+        recent = [b for b in self._rows if b.t_s >= t_end - span]
+        full = self._problem_of(self._rows)
+        k_first = self._grid_index(recent[0].t_s - self.config.window_s / 2)
+        n = full.n_states
+        self._ensure_x(n)
+        x = self._x.copy()
+        # states never estimated yet: constant velocity from the last good one
+        good = np.flatnonzero(np.all(np.isfinite(x[:n]), axis=1))
+        last = good[-1]
+        for k in range(last + 1, n):
+            x[k, :self.dim] = x[k - 1, :self.dim] + self.grid.step_s * x[k - 1, self.dim:]
+            x[k, self.dim:] = x[k - 1, self.dim:]
+        sub = _window_problem(full, k_first)
+        xs = x[k_first:n]
+        prior_cov = np.diag(np.r_[np.full(self.dim, SEED_PRIOR_STD[0] ** 2),
+                                  np.full(self.dim, SEED_PRIOR_STD[1] ** 2)])
+        sol = levenberg_marquardt(sub, xs, priors=[(0, xs[0], prior_cov)],
+                                  max_iterations=self.config.max_iterations)
+        x[k_first:n] = sol.x
+        self._x[:n] = x[:n]
+        shifted = _shift_problem_back(sub, k_first)
+        self._seed_smoother(shifted, x[:n], first_state=k_first, prior=(x[k_first], prior_cov))
+        self._record_window()
+        self.rebuilds.append({"t_s": float(t_end), "error": f"{type(exc).__name__}: {exc}",
+                              "window_start_s": float(self.grid.t0_s + k_first * self.grid.step_s),
+                              "cost": sol.cost})
+
+    # ------------------------------------------------------------ finish
+
+    def finish(self, smooth: bool = True):
+        """Flush a short case's buffer and return the online result and the
+        smoothed batch solution of the whole graph (:class:`~dtrack.backend.batch.BatchResult`)."""
+        if self.init is None:
+            if not self._buffer:
+                raise UnobservableError("no Doppler measurements to track")
+            self._start()
+        self._record_window()
+        full = self._problem_of(self._rows)
+        n = full.n_states
+        self._ensure_x(n)
+        x = self._x[:n].copy()
+        e = self.emitted
+        res = OnlineResult(np.array(e["t_s"]), np.array(e["p"]), np.array(e["v"]),
+                           np.array(e["cov"]), np.array(e["latency_ms"], dtype=float),
+                           self.startup_s, self.init, self.rebuilds, full, x,
+                           first_causal_s=float(e["t_s"][0]))
+        smoothed = solve_batch(full, x, max_iterations=self.config.max_iterations) if smooth else None
+        return res, smoothed
+
+
+def _window_problem(full: Problem, k_first: int) -> Problem:
+    """The measurements whose windows start at or after ``k_first``, re-indexed from 0."""
+    keep = full.layout.start_index >= k_first
+    lay = full.layout
+    from dtrack.backend.models import WindowLayout
+    layout = WindowLayout(lay.start_index[keep] - k_first, lay.end_index[keep] - k_first,
+                          lay.start_offset_s[keep], lay.end_offset_s[keep], lay.window_s)
+    grid = StateGrid(full.grid.t0_s + k_first * full.grid.step_s, full.grid.step_s,
+                     full.grid.n - k_first)
+    return Problem(full.site, full.dim, grid, layout, full.t_s[keep], full.doppler_hz[keep],
+                   full.sigma_hz[keep], full.receiver_index[keep], full.illuminator_m[keep],
+                   full.receiver_m[keep], full.wavelength_m[keep], full.motion, full.config)
+
+
+def _shift_problem_back(sub: Problem, k_first: int) -> Problem:
+    """``sub`` with state indices of the full grid again (for the smoother's keys)."""
+    from dtrack.backend.models import WindowLayout
+    lay = sub.layout
+    layout = WindowLayout(lay.start_index + k_first, lay.end_index + k_first, lay.start_offset_s,
+                          lay.end_offset_s, lay.window_s)
+    grid = StateGrid(sub.grid.t0_s - k_first * sub.grid.step_s, sub.grid.step_s,
+                     sub.grid.n + k_first)
+    return Problem(sub.site, sub.dim, grid, layout, sub.t_s, sub.doppler_hz, sub.sigma_hz,
+                   sub.receiver_index, sub.illuminator_m, sub.receiver_m, sub.wavelength_m,
+                   sub.motion, sub.config)
+
+
+def track_online(site: Site, batches: Iterable[MeasurementBatch], config: BackendConfig,
+                 fail_hook=None, smooth: bool = True):
+    """Run the online tracker over a stream of batches.
+
+    Returns
+    -------
+    OnlineResult, BatchResult or None
+    """
+    tracker = OnlineTracker(site, config, fail_hook=fail_hook)
+    for batch in batches:
+        tracker.push(batch)
+    return tracker.finish(smooth=smooth)

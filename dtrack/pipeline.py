@@ -1,0 +1,244 @@
+"""Case folder in, track out: the tracker's pipeline (``scripts/track.py``).
+
+``track_case`` reads ``site.json`` and ``dopplers.csv`` (and ``truth.csv``
+when present), runs the back end online (causal fixed-lag smoother, then the
+whole smoothed track) or in batch, and writes
+
+- ``OUT/track.csv``: the final smoothed estimates (the format doc's columns);
+- ``OUT/track_online.csv`` (online mode): the causal estimates as emitted,
+  with the latency of each (``latency_ms``; empty for the start-up's one);
+- ``OUT/summary.json``: mode, timings, the initialiser's result and its
+  test, the final cost and its chi-square test (``trustworthy``), and with
+  truth the position error statistics, NEES and ratios to the Cramer-Rao bound;
+- ``OUT/track.geojson`` when the site has an ``origin``.
+
+The Doppler source is pluggable: :func:`track_measurements` takes any
+iterable of :class:`~dtrack.backend.online.MeasurementBatch` (a front end's
+stream) as well as a table.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from dtrack.backend.batch import solve_batch
+from dtrack.backend.config import BackendConfig
+from dtrack.backend.geodesy import enu_to_geodetic
+from dtrack.backend.graph import build_problem, check_observable
+from dtrack.backend.initialiser import chi_square_test, extend_by_dead_reckoning, initialise
+from dtrack.backend.online import batches_from_measurements, track_online
+from dtrack.io.atomic import write_text_atomic
+from dtrack.io.site import read_site
+from dtrack.io.tables import DopplerMeasurements, Track, read_dopplers, read_truth, write_track
+
+
+def _track_from_states(problem, x, cov) -> Track:
+    d = problem.dim
+    return Track(problem.grid.t_s.copy(), x[:, :d].copy(), x[:, d:].copy(), cov[:, :d, :d].copy())
+
+
+def run_batch(site, measurements: DopplerMeasurements, config: BackendConfig) -> dict:
+    """Batch mode: initialiser, LM on the whole graph, Marginals; multi-start fallback."""
+    t0 = time.perf_counter()
+    problem = build_problem(site, measurements, config)
+    init = initialise(problem)
+    best = None
+    tried = []
+    # the initialiser's best minimum first; the others only if its test fails
+    for xh, _ in (init.minima or [(init.x, init.cost)]):
+        x0 = extend_by_dead_reckoning(problem, xh)
+        res = solve_batch(problem, x0, max_iterations=config.max_iterations, covariances=False)
+        tried.append(res.solution.cost)
+        if best is None or res.solution.cost < best.solution.cost:
+            best = res
+        if chi_square_test(problem, best.solution.cost, config.chi2_confidence).passed:
+            break
+    t1 = time.perf_counter()
+    final = solve_batch(problem, best.solution.x, max_iterations=config.max_iterations)
+    t2 = time.perf_counter()
+    test = chi_square_test(problem, final.solution.cost, config.chi2_confidence)
+    return {"problem": problem, "init": init, "solution": final.solution,
+            "covariance": final.covariance, "test": test, "online": None,
+            "timings_s": {"initialiser": init.elapsed_s, "solve": t1 - t0 - init.elapsed_s,
+                          "covariance": final.covariance_s, "total": t2 - t0},
+            "starts_tried_costs": tried}
+
+
+def run_online(site, batches, config: BackendConfig) -> dict:
+    """Online mode on a stream of per-instant batches."""
+    t0 = time.perf_counter()
+    online, smoothed = track_online(site, batches, config)
+    t1 = time.perf_counter()
+    problem = online.problem
+    test = chi_square_test(problem, smoothed.solution.cost, config.chi2_confidence)
+    return {"problem": problem, "init": online.init, "solution": smoothed.solution,
+            "covariance": smoothed.covariance, "test": test, "online": online,
+            "timings_s": {"initialiser": online.init.elapsed_s, "total": t1 - t0,
+                          "final_smoothing": smoothed.solve_s + smoothed.covariance_s}}
+
+
+def track_measurements(site, source, config: BackendConfig) -> dict:
+    """Run the back end on a table or on a stream of batches (pluggable source)."""
+    config.validate()
+    check_observable(site)
+    if config.mode == "batch":
+        if not isinstance(source, DopplerMeasurements):
+            from dtrack.backend.online import _concat
+            source = _concat(list(source))
+        return run_batch(site, source, config)
+    batches = batches_from_measurements(source) if isinstance(source, DopplerMeasurements) else source
+    return run_online(site, batches, config)
+
+
+def _truth_metrics(result, site, measurements, truth, config) -> dict:
+    from dtrack.backend.bound import cramer_rao_bound
+    from dtrack.evaluate.metrics import (bound_error_quantile_m, chi2_band, error_quantile_m,
+                                         nees, position_errors_m, rmse_m)
+    problem = result["problem"]
+    track = result["track"]
+    d = problem.dim
+    if truth.dim < d:
+        return {"note": f"truth.csv is {truth.dim}-D, the track {d}-D: not compared"}
+    _, err = position_errors_m(track, truth)
+    out = {"p50_m": error_quantile_m(err, 0.5), "p90_m": error_quantile_m(err, 0.9),
+           "max_m": float(np.max(err)), "rmse_m": rmse_m(err)}
+    ne = nees(track, truth)
+    lo, hi = chi2_band(d, 1)
+    out["nees_mean"] = float(np.mean(ne))
+    out["nees_in_band_fraction"] = float(np.mean((ne >= lo) & (ne <= hi)))
+    out["nees_band_95"] = [lo, hi]
+    # the bound on the same grid, noise and motion the tracker used
+    sigma = float(problem.sigma_hz[0])
+    bound = cramer_rao_bound(site, measurements, truth, noise_hz=config.noise_hz,
+                             window_s=config.window_s, motion=problem.motion,
+                             step_s=problem.grid.step_s, filtering=result["online"] is not None)
+    b90 = bound_error_quantile_m(bound.smoothing_cov_m2, 0.9)
+    out["bound_p90_m"] = b90
+    out["ratio_p90_to_bound"] = out["p90_m"] / b90
+    out["tracker_sigma_hz"] = sigma
+    online = result["online"]
+    if online is not None:
+        otrack = Track(online.t_s, online.position_m, online.velocity_mps, online.covariance_m2)
+        ot, oerr = position_errors_m(otrack, truth)
+        after = ot >= float(measurements.t_s.min()) + config.startup_s - 1e-9
+        k = np.rint((ot[after] - bound.t_s[0]) / bound.step_s).astype(int)
+        fb90 = bound_error_quantile_m(bound.filtering_cov_m2[k], 0.9) if after.any() else float("nan")
+        op90 = error_quantile_m(oerr[after], 0.9) if after.any() else float("nan")
+        out["online"] = {"causal_p50_m": error_quantile_m(oerr[after], 0.5) if after.any() else None,
+                         "causal_p90_m": op90, "filtering_bound_p90_m": fb90,
+                         "ratio_p90_to_filtering_bound": op90 / fb90,
+                         "after_s": config.startup_s}
+    return out
+
+
+def write_geojson(path, site, track: Track, protected=()):
+    """The track as a GeoJSON LineString of (lon, lat, height) with times."""
+    pos = track.position_m
+    if track.dim == 2:
+        pos = np.column_stack([pos, np.full(len(pos), site.target_altitude_m)])
+    lat, lon, alt = enu_to_geodetic(pos, site.origin)
+    coords = [[round(float(a), 8), round(float(b), 8), round(float(c), 3)]
+              for a, b, c in zip(lon, lat, alt)]
+    doc = {"type": "FeatureCollection", "features": [{
+        "type": "Feature",
+        "geometry": {"type": "LineString", "coordinates": coords},
+        "properties": {"t_s": [round(float(t), 6) for t in track.t_s],
+                       "crs": "WGS-84 longitude, latitude (deg), ellipsoidal height (m)"}}]}
+    write_text_atomic(path, json.dumps(doc) + "\n", protected)
+
+
+def track_case(case_dir, out_dir, config: BackendConfig = BackendConfig(), *,
+               quiet: bool = True) -> dict:
+    """Track a case folder and write its outputs (module doc).
+
+    Returns
+    -------
+    dict
+        The summary written to ``summary.json``.
+    """
+    case = Path(case_dir)
+    out = Path(out_dir)
+    site = read_site(case / "site.json")
+    dop_path = case / "dopplers.csv"
+    measurements = read_dopplers(dop_path, site.receiver_ids)
+    truth_path = case / "truth.csv"
+    truth = read_truth(truth_path) if truth_path.exists() else None
+    protected = [case / "site.json", dop_path, truth_path]
+    protected += [p for p in case.iterdir()] if case.is_dir() else []
+    result = track_measurements(site, measurements, config)
+    problem = result["problem"]
+    result["track"] = _track_from_states(problem, result["solution"].x, result["covariance"])
+    out.mkdir(parents=True, exist_ok=True)
+    write_track(out / "track.csv", result["track"], protected)
+    online = result["online"]
+    summary = {
+        "mode": config.mode,
+        "case": str(case),
+        "dimension": problem.dim,
+        "states": problem.n_states,
+        "measurements": problem.n_measurements,
+        "step_s": problem.grid.step_s,
+        "config": asdict(config),
+        "timings_s": result["timings_s"],
+        "initialiser": result["init"].to_dict(),
+        "final_cost": result["solution"].cost,
+        "final_test": result["test"].to_dict(),
+        "trustworthy": bool(result["test"].passed),
+        "iterations": result["solution"].iterations,
+    }
+    if online is not None:
+        otrack = Track(online.t_s, online.position_m, online.velocity_mps, online.covariance_m2,
+                       {"latency_ms": online.latency_ms})
+        write_track(out / "track_online.csv", otrack, protected)
+        lat = online.latency_ms[np.isfinite(online.latency_ms)]
+        summary["online"] = {
+            "startup_s": online.startup_s, "first_causal_s": online.first_causal_s,
+            "steps": int(len(lat)), "rebuilds": online.rebuilds,
+            "latency_ms": {"p50": float(np.percentile(lat, 50)) if len(lat) else None,
+                           "p99": float(np.percentile(lat, 99)) if len(lat) else None,
+                           "max": float(lat.max()) if len(lat) else None},
+        }
+    if truth is not None:
+        summary["truth"] = _truth_metrics(result, site, measurements, truth, config)
+    if site.origin is not None:
+        write_geojson(out / "track.geojson", site, result["track"], protected)
+    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2, default=_json_default) + "\n",
+                      protected)
+    return summary
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def human_summary(summary: dict) -> str:
+    """A few lines for stdout."""
+    lines = [f"mode {summary['mode']}, {summary['dimension']}-D, {summary['states']} states, "
+             f"{summary['measurements']} Dopplers, {summary['timings_s']['total']:.2f} s",
+             f"final cost {summary['final_cost']:.1f}: chi-square "
+             f"{summary['final_test']['statistic']:.0f} vs {summary['final_test']['threshold']:.0f} "
+             f"-> {'trustworthy' if summary['trustworthy'] else 'NOT trustworthy'}"]
+    if "online" in summary:
+        o = summary["online"]
+        lines.append(f"online: start-up {o['startup_s']:.2f} s, {o['steps']} causal steps, latency "
+                     f"p50 {o['latency_ms']['p50']:.1f} ms p99 {o['latency_ms']['p99']:.1f} ms, "
+                     f"{len(o['rebuilds'])} rebuilds/switches")
+    t = summary.get("truth")
+    if t and "p90_m" in t:
+        lines.append(f"error p50 {t['p50_m']:.2f} m p90 {t['p90_m']:.2f} m max {t['max_m']:.2f} m; "
+                     f"bound p90 {t['bound_p90_m']:.2f} m (ratio {t['ratio_p90_to_bound']:.2f}); "
+                     f"NEES mean {t['nees_mean']:.2f}")
+        if "online" in t:
+            lines.append(f"online causal p90 {t['online']['causal_p90_m']:.2f} m vs filtering bound "
+                         f"{t['online']['filtering_bound_p90_m']:.2f} m "
+                         f"(ratio {t['online']['ratio_p90_to_filtering_bound']:.2f})")
+    return "\n".join(lines)
