@@ -6,7 +6,7 @@ whole smoothed track) or in batch, and writes
 
 - ``OUT/track.csv``: the final smoothed estimates (the format doc's columns);
 - ``OUT/track_online.csv`` (online mode): the causal estimates as emitted,
-  with the latency of each (``latency_ms``; empty for the start-up's one);
+  with the latency of each (``latency_ms``; the first row's is the start-up processing);
 - ``OUT/summary.json``: mode, timings, the initialiser's result and its
   test, the final cost and its chi-square test (``trustworthy``), and with
   truth the position error statistics, NEES and ratios to the Cramer-Rao bound;
@@ -195,9 +195,11 @@ def track_case(case_dir, out_dir, config: BackendConfig = BackendConfig(), *,
         otrack = Track(online.t_s, online.position_m, online.velocity_mps, online.covariance_m2,
                        {"latency_ms": online.latency_ms})
         write_track(out / "track_online.csv", otrack, protected)
-        lat = online.latency_ms[np.isfinite(online.latency_ms)]
+        # row 0 is the start-up's estimate; its latency is the start-up processing
+        lat = online.latency_ms[1:]
         summary["online"] = {
             "startup_s": online.startup_s, "first_causal_s": online.first_causal_s,
+            "startup_processing_ms": float(online.latency_ms[0]),
             "steps": int(len(lat)), "rebuilds": online.rebuilds,
             "latency_ms": {"p50": float(np.percentile(lat, 50)) if len(lat) else None,
                            "p99": float(np.percentile(lat, 99)) if len(lat) else None,

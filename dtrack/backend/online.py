@@ -185,6 +185,7 @@ class OnlineTracker:
     # ------------------------------------------------------------ start-up
 
     def _start(self):
+        t_start = time.perf_counter()
         buf = self._buffer
         meas = _concat(buf)
         if len(np.unique(meas.t_s)) < 2:
@@ -206,8 +207,10 @@ class OnlineTracker:
         self._active = 0
         self._t_started = float(buf[-1].t_s)
         self._last_check = self._t_started
-        # the first causal estimate: the newest buffered instant, from the batch solve
+        # the first causal estimate: the newest buffered instant, from the start-up
+        # solve; its latency is the whole start-up processing
         self._emit_from_smoother(buf[-1].t_s, latency_ms=np.nan)
+        self.emitted["latency_ms"][-1] = (time.perf_counter() - t_start) * 1e3
 
     def _seed_smoother(self, problem: Problem, x, first_state: int, prior=None):
         """A fresh smoother holding ``problem``'s graph from ``first_state`` on."""
