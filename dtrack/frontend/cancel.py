@@ -1,0 +1,262 @@
+r"""Clutter cancellation: the ECA family, on samples and on block products.
+
+The extensive cancellation algorithm removes the direct path and static
+clutter from the surveillance channel ``s`` by least squares over delayed
+copies of the reference ``r`` (columns ``c_i(n) = r(n - k_i) e^{j 2 pi f_i n/fs}``,
+``f_i = 0`` for plain ECA, small ``f_i != 0`` for fluctuating clutter):
+
+.. math::
+
+    w = \arg\min_w \| s - C w \|^2 = (C^H C)^{-1} C^H s, \qquad e = s - C w
+
+The weights are estimated over the **whole** integration window: weights per
+short batch act as a high-pass about 1/batch wide and notch slow targets.
+
+Block form (the streaming front end)
+------------------------------------
+Everything the zero-delay CAF of ``e`` needs is linear in a few block sums
+over blocks ``b`` of ``L`` samples (0.5 ms) with block-centre times ``t_b``:
+
+.. math::
+
+    q_{d,b} = \sum_{n \in b} r(n-d)\, r^*(n), \qquad
+    x_{d,b} = \sum_{n \in b} s(n)\, r^*(n-d), \qquad d = 0 .. K-1
+
+    (C^H C)_{ij} \approx \sum_b e^{j 2\pi (f_j - f_i) t_b} q_{k_j - k_i, b}
+        \;(k_j \ge k_i), \qquad
+    (C^H s)_i \approx \sum_b e^{-j 2\pi f_i t_b} x_{k_i, b}
+
+    z_b = \sum_{n \in b} e(n) r^*(n)
+        \approx x_{0,b} - \sum_i w_i e^{j 2\pi f_i t_b} q_{k_i, b}
+
+The approximations are edge terms of ``K`` samples per window (relative size
+``K/N``, 1e-5) and, for Doppler-shifted columns, the phase held constant over
+a block (``2 pi f_i L/fs``: 0.2 degrees for 1 Hz).  So the canceller for a
+0.5 s window is solved from 1000 x K numbers instead of 1.25 M samples, and
+each hop only computes the products of its own new samples.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+
+
+def column_set(n_taps: int, doppler_columns: int = 0, spacing_hz: float = 1.0, column_taps: int = 2):
+    """Delays and Doppler shifts of the canceller's columns.
+
+    Returns
+    -------
+    taps : ndarray of int, shape (m,)
+        Delay of each column, samples.
+    freqs_hz : ndarray, shape (m,)
+        Doppler shift of each column, Hz (0 for the plain ECA columns, listed first).
+    """
+    taps = list(range(n_taps))
+    freqs = [0.0] * n_taps
+    for k in range(1, doppler_columns + 1):
+        for sign in (1.0, -1.0):
+            for d in range(column_taps):
+                taps.append(d)
+                freqs.append(sign * k * spacing_hz)
+    return np.array(taps, dtype=int), np.array(freqs, dtype=float)
+
+
+def delayed_columns(reference, taps, freqs_hz=None, fs_hz=1.0, history=None, t0_s=0.0):
+    """The canceller's column matrix ``C`` (exact, for tests and the baseline).
+
+    Parameters
+    ----------
+    reference : ndarray, shape (n,)
+    taps : array of int
+        Delays, samples (>= 0).
+    freqs_hz : array, optional
+        Doppler shift per column, Hz.
+    fs_hz : float
+        Sample rate, Hz (for the Doppler shifts).
+    history : ndarray, optional
+        Reference samples just before ``reference`` (at least ``max(taps)``);
+        zeros when omitted.
+    t0_s : float
+        Time of sample 0 in the phase of the shifted columns, s.
+
+    Returns
+    -------
+    ndarray, shape (n, len(taps)), complex
+    """
+    r = np.asarray(reference)
+    kmax = int(np.max(taps))
+    hist = np.zeros(kmax, r.dtype) if history is None else np.asarray(history)[len(history) - kmax:]
+    ext = np.concatenate([hist, r]) if kmax else r
+    n = len(r)
+    cols = np.stack([ext[kmax - k: kmax - k + n] for k in taps], axis=1)
+    if freqs_hz is not None and np.any(np.asarray(freqs_hz) != 0):
+        t = t0_s + np.arange(n) / fs_hz
+        cols = cols * np.exp(2j * np.pi * np.outer(t, freqs_hz))
+    return cols
+
+
+def cancel_clutter(reference, surveillance, n_taps=10, history=None, freqs_hz=None, fs_hz=1.0, taps=None):
+    """ECA on samples: least-squares weights over the whole input, and the residual.
+
+    Parameters
+    ----------
+    reference, surveillance : ndarray, shape (n,)
+    n_taps : int
+        Delays 0 .. n_taps-1 (ignored when ``taps`` is given).
+    history : ndarray, optional
+        Reference samples before the window (zeros when omitted).
+    freqs_hz, fs_hz, taps : optional
+        Columns with Doppler shifts (see :func:`column_set`).
+
+    Returns
+    -------
+    residual : ndarray, shape (n,)
+        ``e = s - C w``.
+    weights : ndarray, shape (m,)
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> r = rng.standard_normal(4000) + 1j * rng.standard_normal(4000)
+    >>> s = 3 * r + 0.5 * np.roll(r, 2)
+    >>> e, w = cancel_clutter(r, s, 4)
+    >>> bool(np.abs(e[8:]).max() < 1e-9)
+    True
+    """
+    taps = np.arange(n_taps) if taps is None else np.asarray(taps)
+    C = delayed_columns(reference, taps, freqs_hz, fs_hz, history).astype(np.complex128)
+    s = np.asarray(surveillance, dtype=np.complex128)
+    A = C.conj().T @ C
+    p = C.conj().T @ s
+    w = solve_weights(A, p)
+    return s - C @ w, w
+
+
+def solve_weights(A, p):
+    """Solve the Hermitian normal equations ``A w = p`` (Cholesky, light loading)."""
+    A = np.asarray(A, dtype=np.complex128)
+    load = 1e-10 * np.real(np.trace(A)) / len(A)
+    try:
+        cf = scipy.linalg.cho_factor(A + load * np.eye(len(A)), lower=True, check_finite=False)
+        return scipy.linalg.cho_solve(cf, p, check_finite=False)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(A, p, rcond=None)[0]
+
+
+def block_lag_products(reference, surveillance, n_taps, block_len, history=None):
+    """Per-block lag products ``q`` and cross terms ``x`` (see module doc).
+
+    Parameters
+    ----------
+    reference, surveillance : ndarray of complex64, shape (n,)
+        ``n`` a multiple of ``block_len``.
+    n_taps : int
+        Lags 0 .. n_taps-1.
+    block_len : int
+        Samples per block.
+    history : ndarray, optional
+        The ``n_taps - 1`` reference samples before ``reference`` (zeros
+        when omitted).
+
+    Returns
+    -------
+    q, x : ndarray of complex128, shape (n // block_len, n_taps)
+        ``q[b, d] = sum r(n-d) conj(r(n))``, ``x[b, d] = sum s(n) conj(r(n-d))``.
+    """
+    r = np.ascontiguousarray(reference, dtype=np.complex64)
+    s = np.ascontiguousarray(surveillance, dtype=np.complex64)
+    n = len(r)
+    nb = n // block_len
+    if nb * block_len != n:
+        raise ValueError("length must be a multiple of block_len")
+    K = int(n_taps)
+    hist = np.zeros(K - 1, np.complex64) if history is None else np.asarray(history, np.complex64)[-(K - 1):] \
+        if K > 1 else np.zeros(0, np.complex64)
+    ext = np.concatenate([hist, r]) if K > 1 else r
+    rc = np.conj(r)
+    sc = np.conj(s)
+    ones = np.ones(block_len, np.complex64)
+    tmp = np.empty(n, np.complex64)
+    q = np.empty((nb, K), np.complex128)
+    x = np.empty((nb, K), np.complex128)
+    # One multiply and one matrix-vector product (the block sums) per lag:
+    # the big arrays are touched twice per lag, which bounds the cost.
+    for d in range(K):
+        rd = ext[K - 1 - d: K - 1 - d + n]
+        np.multiply(rd, rc, out=tmp)
+        q[:, d] = tmp.reshape(nb, block_len) @ ones
+        np.multiply(rd, sc, out=tmp)
+        x[:, d] = np.conj(tmp.reshape(nb, block_len) @ ones)
+    return q, x
+
+
+def _lag(q, m):
+    """``q`` at signed lag ``m``: ``q[:, m]`` for m >= 0, ``conj(q[:, -m])`` otherwise."""
+    return q[:, m] if m >= 0 else np.conj(q[:, -m])
+
+
+def normal_equations_from_blocks(q, x, t_b, taps, freqs_hz):
+    """``C^H C`` and ``C^H s`` of a window from its block products.
+
+    Parameters
+    ----------
+    q, x : ndarray, shape (nb, K)
+        From :func:`block_lag_products`, the window's blocks.
+    t_b : ndarray, shape (nb,)
+        Block-centre times, s (any common origin).
+    taps, freqs_hz : ndarray, shape (m,)
+        From :func:`column_set`.
+
+    Returns
+    -------
+    A : ndarray, shape (m, m), Hermitian
+    p : ndarray, shape (m,)
+    """
+    taps = np.asarray(taps)
+    freqs = np.asarray(freqs_hz, dtype=float)
+    m = len(taps)
+    if not np.any(freqs):
+        Q = q.sum(axis=0)
+        X = x.sum(axis=0)
+        d = taps[None, :] - taps[:, None]
+        A = np.where(d >= 0, Q[np.abs(d)], np.conj(Q[np.abs(d)]))
+        return A, X[taps]
+    A = np.empty((m, m), np.complex128)
+    for i in range(m):
+        for j in range(i, m):
+            d = taps[j] - taps[i]
+            df = freqs[j] - freqs[i]
+            if d >= 0:
+                v = (np.exp(2j * np.pi * df * t_b) @ q[:, d]) if df else q[:, d].sum()
+            else:
+                v = np.conj((np.exp(-2j * np.pi * df * t_b) @ q[:, -d]) if df else q[:, -d].sum())
+            A[i, j] = v
+            A[j, i] = np.conj(v)
+    phase = np.exp(-2j * np.pi * np.outer(freqs, t_b))                # (m, nb)
+    p = np.einsum("mb,bm->m", phase, x[:, taps])
+    return A, p
+
+
+def cancelled_block_products(q, x, t_b, taps, freqs_hz, weights, delay=0):
+    """Block sums ``z_b`` of ``e(n) conj(r(n - delay))`` for the cancelled ``e``.
+
+    ``delay = 0`` is the zero-delay CAF's input; small delays (< K) reuse the
+    same products: ``sum_b r(n-k) r*(n-delay) ~ q_{k-delay, b}``.
+
+    Returns
+    -------
+    ndarray, shape (nb,), complex
+    """
+    taps = np.asarray(taps)
+    freqs = np.asarray(freqs_hz, dtype=float)
+    z = x[:, delay].copy()
+    plain = freqs == 0
+    if plain.all() and delay == 0:
+        return z - q[:, taps] @ weights
+    for i in range(len(taps)):
+        col = _lag(q, int(taps[i]) - delay)
+        if freqs[i]:
+            col = col * np.exp(2j * np.pi * freqs[i] * t_b)
+        z -= weights[i] * col
+    return z

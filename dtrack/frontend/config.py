@@ -1,0 +1,165 @@
+"""Every parameter of the front end, with its default and unit.
+
+One frozen dataclass; :mod:`dtrack.config` maps it one to one onto a TOML
+table ``[frontend]`` and onto ``--field-name`` flags.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+from dtrack.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class FrontendConfig:
+    """Parameters of the front end (capture -> Doppler measurements).
+
+    Attributes
+    ----------
+    window_s : float
+        Coherent integration window of the CAF, s (Doppler resolution 1/T).
+    hop_s : float
+        Spacing of the measurement instants, s; a multiple of ``block_s``.
+    block_s : float
+        Sum-decimation block of the zero-delay products, s; the CAF spans
+        +-1/(2 block_s) Hz.  ``sample_rate * block_s`` must be an integer.
+    eca_taps : int
+        Delayed reference copies (0 .. eca_taps-1 samples) in the canceller.
+    doppler_columns : int
+        Pairs of Doppler-shifted columns (+-k * spacing, k = 1..n) added to the
+        canceller for fluctuating clutter; 0 disables.
+    doppler_column_spacing_hz : float
+        Doppler step of those columns, Hz.
+    doppler_column_taps : int
+        Delays (0 .. n-1 samples) that get Doppler-shifted columns.
+    delay_search_samples : int
+        CAF also at delays 1..n samples, maximum taken per Doppler (< eca_taps).
+    taper : str
+        Window over the integration time: ``hann`` or ``rect``.
+    zero_pad : int
+        FFT length = next power of two >= zero_pad * blocks per window.
+    doppler_max_hz : float
+        Targets are searched in [-doppler_max_hz, +doppler_max_hz].
+    zero_doppler_exclusion_hz : float
+        Detections with |f| below this are ignored (cancellation residue).
+    cfar_gamma : float
+        CA-CFAR scale: detect where power > gamma * mean of training cells.
+    cfar_half_length_hz : float
+        Training cells on each side of the cell under test (C), Hz.
+    cfar_guard_hz : float
+        Guard cells on each side, Hz.
+    line_spacing_hz : float
+        The illuminator's ambiguity lines sit at multiples of this (LTE: 200 Hz
+        sync period; 1 kHz subframe lines are multiples too); 0 disables.
+    line_width_hz : float
+        Half width of a line, Hz.
+    line_orders : int
+        Lines / sidelobes checked at +-1..n multiples.
+    line_sidelobe_margin_db : float
+        A detection is a sidelobe of another when the power one line spacing
+        away is this much stronger, dB.
+    track_q_hz2_s3 : float
+        Process noise of the Doppler track (white-noise Doppler rate change),
+        Hz^2/s^3.
+    meas_sigma_scale : float
+        Measurement sigma = scale * sqrt(3) / (pi T sqrt(snr)) (Cramer-Rao of a
+        tone, inflated for the taper and overlapping windows).
+    meas_sigma_floor_hz : float
+        Lower bound of the measurement sigma, Hz.
+    gate_sigma : float
+        Association gate, in innovation standard deviations.
+    gate_min_hz : float
+        Smallest gate half width, Hz.
+    coast_max_s : float
+        A track survives this long without an associated detection, s.
+    confirm_hits : int
+        Consecutive consistent detections that confirm a new track.
+    init_gate_hz : float
+        Largest step between consecutive detections of a tentative track, Hz.
+    max_doppler_rate_hz_s : float
+        Largest Doppler rate of a drone; faster tentatives are not confirmed
+        (a car passing close by), Hz/s.
+    fill_max_gap_s : float
+        Missed instants inside a track are filled from the smoother when the
+        gap is at most this long, s.
+    workers : int
+        Threads processing receivers in parallel (BLAS pinned to 1 thread each).
+    """
+
+    window_s: float = 0.5
+    hop_s: float = 0.05
+    block_s: float = 0.0005
+    eca_taps: int = 10
+    doppler_columns: int = 0
+    doppler_column_spacing_hz: float = 1.0
+    doppler_column_taps: int = 2
+    delay_search_samples: int = 0
+    taper: str = "hann"
+    zero_pad: int = 4
+    doppler_max_hz: float = 150.0
+    zero_doppler_exclusion_hz: float = 3.0
+    cfar_gamma: float = 12.0
+    cfar_half_length_hz: float = 16.0
+    cfar_guard_hz: float = 4.0
+    line_spacing_hz: float = 200.0
+    line_width_hz: float = 3.0
+    line_orders: int = 5
+    line_sidelobe_margin_db: float = 6.0
+    track_q_hz2_s3: float = 200.0
+    meas_sigma_scale: float = 1.5
+    meas_sigma_floor_hz: float = 0.05
+    gate_sigma: float = 4.0
+    gate_min_hz: float = 1.5
+    coast_max_s: float = 1.5
+    confirm_hits: int = 4
+    init_gate_hz: float = 3.0
+    max_doppler_rate_hz_s: float = 40.0
+    fill_max_gap_s: float = 0.25
+    workers: int = 2
+
+    def __post_init__(self):
+        where = "frontend"
+        positive = ("window_s", "hop_s", "block_s", "doppler_max_hz", "cfar_gamma", "cfar_half_length_hz",
+                    "line_width_hz", "track_q_hz2_s3", "meas_sigma_scale", "meas_sigma_floor_hz",
+                    "gate_sigma", "init_gate_hz", "max_doppler_rate_hz_s")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ConfigError(where, name, f"must be positive, got {getattr(self, name)}")
+        for name in ("cfar_guard_hz", "zero_doppler_exclusion_hz", "line_spacing_hz", "gate_min_hz",
+                     "coast_max_s", "fill_max_gap_s", "doppler_column_spacing_hz"):
+            if getattr(self, name) < 0:
+                raise ConfigError(where, name, f"must not be negative, got {getattr(self, name)}")
+        for name, low in (("eca_taps", 1), ("doppler_columns", 0), ("doppler_column_taps", 1),
+                          ("delay_search_samples", 0), ("zero_pad", 1), ("line_orders", 0),
+                          ("confirm_hits", 1), ("workers", 1)):
+            if getattr(self, name) < low:
+                raise ConfigError(where, name, f"must be >= {low}, got {getattr(self, name)}")
+        if self.taper not in ("hann", "rect"):
+            raise ConfigError(where, "taper", f"expected 'hann' or 'rect', got {self.taper!r}")
+        ratio = self.hop_s / self.block_s
+        if abs(ratio - round(ratio)) > 1e-6:
+            raise ConfigError(where, "hop_s", f"must be a multiple of block_s ({self.block_s} s)")
+        ratio = self.window_s / self.block_s
+        if abs(ratio - round(ratio)) > 1e-6:
+            raise ConfigError(where, "window_s", f"must be a multiple of block_s ({self.block_s} s)")
+        if self.window_s < self.hop_s:
+            raise ConfigError(where, "window_s", "must be at least hop_s")
+        if self.delay_search_samples >= self.eca_taps:
+            raise ConfigError(where, "delay_search_samples", "must be below eca_taps")
+        if self.doppler_columns and self.doppler_column_taps > self.eca_taps:
+            raise ConfigError(where, "doppler_column_taps", "must not exceed eca_taps")
+        if self.doppler_max_hz >= 0.5 / self.block_s:
+            raise ConfigError(where, "doppler_max_hz", f"must be below 1/(2 block_s) = {0.5 / self.block_s} Hz")
+
+    @property
+    def blocks_per_hop(self) -> int:
+        return int(round(self.hop_s / self.block_s))
+
+    @property
+    def blocks_per_window(self) -> int:
+        return int(round(self.window_s / self.block_s))
+
+    @classmethod
+    def field_names(cls):
+        return [f.name for f in fields(cls)]

@@ -1,0 +1,162 @@
+r"""Detection along Doppler: CA-CFAR (the seed's eq. 4), line rejection, peaks.
+
+CA-CFAR: a cell ``i`` is detected when
+
+.. math::
+
+    P_i > \gamma \, \frac{1}{2C} \sum_{0 < |j - i| - G \le C} P_j
+
+with ``C`` training cells and ``G`` guard cells on each side (circular: the
+block-sum CAF is periodic in Doppler).  For independent exponential cells
+(noise) the false-alarm probability is ``(1 + gamma / (2C))^(-2C)``.
+
+Sub-bin refinement: the three spectrum samples around a peak are fitted by a
+parabola in log power (a Gaussian in power), whose vertex is the estimate;
+with a Hann taper and 4x zero padding its bias is below 0.01 of a bin.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def ca_cfar(power, gamma, half_length, guard=0, circular=True):
+    """Cell-averaging CFAR along the last axis.
+
+    Parameters
+    ----------
+    power : ndarray, shape (n,)
+        Power per cell (linear).
+    gamma : float
+        Threshold scale on the training mean.
+    half_length : int
+        Training cells C on each side.
+    guard : int
+        Guard cells G on each side.
+    circular : bool
+        Wrap around the ends (periodic spectrum); otherwise the ends use the
+        available cells.
+
+    Returns
+    -------
+    detected : ndarray of bool, shape (n,)
+    noise : ndarray, shape (n,)
+        Training mean at each cell (the local noise estimate).
+    """
+    p = np.asarray(power, dtype=float)
+    n = len(p)
+    C, G = int(half_length), int(guard)
+    if circular:
+        ext = np.concatenate([p[n - C - G:], p, p[:C + G]])
+        cs = np.concatenate([[0.0], np.cumsum(ext)])
+        i = np.arange(n) + C + G
+        left = cs[i - G] - cs[i - G - C]
+        right = cs[i + G + 1 + C] - cs[i + G + 1]
+        noise = (left + right) / (2 * C)
+    else:
+        cs = np.concatenate([[0.0], np.cumsum(p)])
+        i = np.arange(n)
+        lo1, hi1 = np.clip(i - G - C, 0, n), np.clip(i - G, 0, n)
+        lo2, hi2 = np.clip(i + G + 1, 0, n), np.clip(i + G + 1 + C, 0, n)
+        count = (hi1 - lo1) + (hi2 - lo2)
+        noise = (cs[hi1] - cs[lo1] + cs[hi2] - cs[lo2]) / np.maximum(count, 1)
+    return p > gamma * noise, noise
+
+
+def cfar_false_alarm_probability(gamma, half_length):
+    """Theoretical P_fa of CA-CFAR on independent exponential cells."""
+    n = 2 * half_length
+    return (1.0 + gamma / n) ** (-n)
+
+
+def refine_peak(power, index, step):
+    """Sub-bin position of a peak: vertex of a parabola through log power.
+
+    Parameters
+    ----------
+    power : ndarray, shape (n,)
+    index : int or ndarray of int
+        Peak cells (not at the ends).
+    step : float
+        Cell spacing (Hz).
+
+    Returns
+    -------
+    offset : ndarray
+        Offset from ``index`` in units of ``step`` (within +-0.5 cells).
+    peak_power : ndarray
+        Interpolated power at the vertex.
+    """
+    i = np.asarray(index)
+    n = len(power)
+    lp = np.log(np.maximum(power, 1e-300))
+    a, b, c = lp[(i - 1) % n], lp[i], lp[(i + 1) % n]
+    den = a - 2 * b + c
+    delta = np.where(den < 0, 0.5 * (a - c) / np.where(den < 0, den, -1.0), 0.0)
+    delta = np.clip(delta, -0.5, 0.5)
+    peak = np.exp(b - 0.25 * (a - c) * delta)
+    return delta * step, peak
+
+
+def local_peaks(power, mask):
+    """Indices of detected cells that are local maxima (circular)."""
+    p = np.asarray(power)
+    left, right = np.roll(p, 1), np.roll(p, -1)
+    return np.flatnonzero(mask & (p >= left) & (p > right))
+
+
+def find_candidates(doppler_hz, power, config):
+    """Target candidates of one CAF: CFAR, peaks, exclusions, line rejection.
+
+    Parameters
+    ----------
+    doppler_hz : ndarray, shape (n,)
+        Uniform, increasing, covering the whole block-sum band.
+    power : ndarray, shape (n,)
+        CAF power (linear).
+    config : FrontendConfig
+
+    Returns
+    -------
+    doppler_hz : ndarray, shape (m,)
+        Refined Doppler of each candidate, strongest first.
+    snr_db : ndarray, shape (m,)
+        Peak power over the CFAR noise estimate, dB.
+    noise : ndarray, shape (n,)
+        CFAR noise estimate per cell (for SNR at any Doppler).
+    """
+    c = config
+    df = float(doppler_hz[1] - doppler_hz[0])
+    C = max(int(round(c.cfar_half_length_hz / df)), 1)
+    G = int(round(c.cfar_guard_hz / df))
+    # The zero-Doppler residue of cancellation would raise the noise estimate
+    # of every cell whose training cells reach it (masking slow targets):
+    # the CFAR sees the median there instead.
+    p_cfar = np.array(power, dtype=float)
+    p_cfar[np.abs(doppler_hz) < c.zero_doppler_exclusion_hz] = np.median(p_cfar)
+    detected, noise = ca_cfar(p_cfar, c.cfar_gamma, C, G, circular=True)
+    peaks = local_peaks(p_cfar, detected)
+    if peaks.size == 0:
+        return np.zeros(0), np.zeros(0), noise
+    offset, peak_power = refine_peak(power, peaks, df)
+    f = doppler_hz[peaks] + offset
+    keep = (np.abs(f) >= c.zero_doppler_exclusion_hz) & (np.abs(f) <= c.doppler_max_hz)
+    if c.line_spacing_hz > 0 and c.line_orders > 0:
+        orders = np.concatenate([-np.arange(1, c.line_orders + 1), np.arange(1, c.line_orders + 1)])
+        # Fixed lines of the illuminator itself (what cancellation left of them).
+        nearest = np.round(f / c.line_spacing_hz)
+        on_line = (nearest != 0) & (np.abs(f - nearest * c.line_spacing_hz) < c.line_width_hz)
+        keep &= ~on_line
+        # Sidelobes of a stronger echo one or more line spacings away.
+        w = max(int(round(c.line_width_hz / df)), 1)
+        n = len(power)
+        margin = 10 ** (c.line_sidelobe_margin_db / 10)
+        for j in np.flatnonzero(keep):
+            shifted = peaks[j] + np.round(orders * c.line_spacing_hz / df).astype(int)
+            around = (shifted[:, None] + np.arange(-w, w + 1)[None]) % n
+            if power[around].max() > margin * peak_power[j]:
+                keep[j] = False
+    f, pk, idx = f[keep], peak_power[keep], peaks[keep]
+    order = np.argsort(pk)[::-1]
+    snr = 10 * np.log10(pk[order] / noise[idx[order]])
+    return f[order], snr, noise

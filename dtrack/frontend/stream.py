@@ -1,0 +1,333 @@
+"""Streaming front end: a capture, hop by hop, to Doppler measurements.
+
+The layer on top of the pure functions (:mod:`.cancel`, :mod:`.caf`,
+:mod:`.detect`, :mod:`.kalman`).  Per receiver and per hop it reads only the
+hop's new samples (memory-mapped), computes their block lag products and
+cross terms (:func:`block_lag_products`), keeps the last window's worth
+(1000 x K numbers) and solves the full-window canceller on them, then forms
+the zero-delay CAF by a short FFT, detects, and tracks.  The work per hop is
+proportional to the hop, not the window, and memory is bounded by one hop of
+samples per receiver.
+
+Measurement instants lie on one grid for the whole capture, on the capture
+clock (0 at the earliest ``core:datetime``): window ``k`` covers
+``[k hop, k hop + window)`` and its measurement is stamped at the centre.  A
+receiver that starts later or ends earlier simply has no measurements there.
+
+Receivers run in a thread pool (numpy's big-array kernels release the GIL)
+with BLAS pinned to one thread (:mod:`threadpoolctl`): many tiny solves with
+multithreaded BLAS on two cores are several times slower.
+"""
+
+from __future__ import annotations
+
+import math
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from dtrack.errors import CaptureError
+from dtrack.frontend.caf import block_caf, fft_length, taper_window
+from dtrack.frontend.cancel import (block_lag_products, cancelled_block_products, column_set,
+                                    normal_equations_from_blocks, solve_weights)
+from dtrack.frontend.config import FrontendConfig
+from dtrack.frontend.detect import find_candidates
+from dtrack.frontend.kalman import DopplerTracker, measurement_sigma_hz, rts_smooth
+from dtrack.io.capture import Capture, read_capture
+from dtrack.io.tables import DopplerMeasurements
+
+
+@dataclass
+class InstantResult:
+    """One receiver at one instant: the CAF, its candidates and the tracker's step."""
+
+    t_s: float
+    doppler_hz: np.ndarray      # candidates, strongest first
+    snr_db: np.ndarray
+    power_db: np.ndarray        # CAF over the plotted span, dB over the noise floor
+    step: object = None         # kalman.TrackStep
+    noise_at: object = None     # callable f -> noise power (for SNR of filled instants)
+    power_at: object = None
+
+
+class ReceiverFrontend:
+    """Hop-by-hop processing of one recording (state: one window of block products).
+
+    Parameters
+    ----------
+    recording : dtrack.io.capture.Recording
+    config : FrontendConfig
+    """
+
+    def __init__(self, recording, config: FrontendConfig):
+        c = config
+        self.rec = recording
+        self.c = c
+        fs = recording.sample_rate_hz
+        L = fs * c.block_s
+        if abs(L - round(L)) > 1e-6 * max(L, 1):
+            raise CaptureError(recording.meta_path, "global.core:sample_rate",
+                               f"{fs:g} Hz times block_s {c.block_s:g} s is not a whole number of samples; "
+                               f"choose a block_s that divides the sample period")
+        self.L = int(round(L))
+        if self.L < 1:
+            raise CaptureError(recording.meta_path, "global.core:sample_rate", "sample rate too low for block_s")
+        self.H = c.blocks_per_hop
+        self.W = c.blocks_per_window
+        self.K = c.eca_taps
+        self.taps, self.freqs = column_set(c.eca_taps, c.doppler_columns, c.doppler_column_spacing_hz,
+                                           c.doppler_column_taps)
+        # Block-centre times relative to the window centre.
+        self.t_b = ((np.arange(self.W) * self.L + (self.L - 1) / 2) / fs) - c.window_s / 2
+        self.nfft = fft_length(self.W, c.zero_pad)
+        self.taper = taper_window(c.taper, self.W)
+        self.doppler = np.fft.fftshift(np.fft.fftfreq(self.nfft, d=c.block_s))
+        self.span = np.abs(self.doppler) <= c.doppler_max_hz
+        # First instant whose window starts inside the recording, and the last.
+        self.k_first = int(math.ceil(recording.start_s / c.hop_s - 1e-9))
+        self.s0 = int(round((self.k_first * c.hop_s - recording.start_s) * fs))
+        n_windows = (recording.n_samples - self.s0 - self.W * self.L) // (self.H * self.L) + 1
+        self.k_last = self.k_first + n_windows - 1
+        self.next_sample = self.s0
+        self.q = np.zeros((0, self.K), np.complex128)
+        self.x = np.zeros((0, self.K), np.complex128)
+        self.history = np.zeros(max(self.K - 1, 0), np.complex64)
+        if self.s0 > 0:
+            self.history = self.rec.read(self.s0 - (self.K - 1), self.K - 1)[0] if self.K > 1 else self.history
+        self.tracker = DopplerTracker(c)
+
+    def has_instant(self, k: int) -> bool:
+        return self.k_first <= k <= self.k_last
+
+    def _advance(self, n_blocks):
+        n = n_blocks * self.L
+        ref, surv = self.rec.read(self.next_sample, n)
+        q, x = block_lag_products(ref, surv, self.K, self.L, self.history)
+        if self.K > 1:
+            self.history = ref[-(self.K - 1):].copy()
+        self.next_sample += n
+        self.q = np.concatenate([self.q, q])[-self.W:]
+        self.x = np.concatenate([self.x, x])[-self.W:]
+
+    def caf(self):
+        """CAF power (nfft,) of the current window after full-window cancellation."""
+        A, p = normal_equations_from_blocks(self.q, self.x, self.t_b, self.taps, self.freqs)
+        w = solve_weights(A, p)
+        z = cancelled_block_products(self.q, self.x, self.t_b, self.taps, self.freqs, w)
+        _, power = block_caf(z, self.c.block_s, self.nfft, self.taper)
+        for d in range(1, self.c.delay_search_samples + 1):
+            zd = cancelled_block_products(self.q, self.x, self.t_b, self.taps, self.freqs, w, delay=d)
+            power = np.maximum(power, block_caf(zd, self.c.block_s, self.nfft, self.taper)[1])
+        return power
+
+    def process(self, k: int) -> InstantResult:
+        """Advance to instant ``k`` (the next one this receiver has) and measure."""
+        need = self.W if self.q.shape[0] == 0 else self.H
+        self._advance(need)
+        power = self.caf()
+        cand_f, cand_snr, noise = find_candidates(self.doppler, power, self.c)
+        t = (k * self.c.hop_s) + self.c.window_s / 2
+        step = self.tracker.step(t, cand_f, cand_snr)
+        floor = np.median(noise)
+        span_db = (10 * np.log10(np.maximum(power[self.span], 1e-300) / floor)).astype(np.float32)
+        dop = self.doppler
+
+        def noise_at(f):
+            return np.interp(f, dop, noise)
+
+        def power_at(f):
+            return np.interp(f, dop, power)
+        return InstantResult(t, cand_f, cand_snr, span_db, step, noise_at, power_at)
+
+
+def _instants(frontends):
+    k0 = min(f.k_first for f in frontends)
+    k1 = max(f.k_last for f in frontends)
+    return range(k0, k1 + 1)
+
+
+def _run(capture: Capture, config: FrontendConfig, progress=False):
+    """Yield ``(k, t_s, [(receiver_index, InstantResult), ...])`` in time order."""
+    frontends = [ReceiverFrontend(rec, config) for rec in capture.recordings]
+    ks = _instants(frontends)
+    if progress:
+        from tqdm import tqdm
+        ks = tqdm(ks, desc="front end", unit="hop", mininterval=1.0)
+    with threadpool_limits(limits=1), ThreadPoolExecutor(max_workers=config.workers) as pool:
+        for k in ks:
+            active = [i for i, f in enumerate(frontends) if f.has_instant(k)]
+            if config.workers > 1 and len(active) > 1:
+                results = list(pool.map(lambda i: frontends[i].process(k), active))
+            else:
+                results = [frontends[i].process(k) for i in active]
+            yield k, k * config.hop_s + config.window_s / 2, list(zip(active, results)), frontends
+
+
+@dataclass
+class Spectrogram:
+    """Time-Doppler map of one receiver: ``power_db[t, f]`` over the noise floor."""
+
+    t_s: np.ndarray
+    doppler_hz: np.ndarray
+    power_db: np.ndarray
+
+
+@dataclass
+class FrontendResult:
+    """Output of :func:`process_capture`.
+
+    Attributes
+    ----------
+    measurements : DopplerMeasurements
+        Smoothed Dopplers (the content of dopplers.csv), SNR per row.
+    raw : DopplerMeasurements
+        The detections the tracker associated, before smoothing.
+    filtered : DopplerMeasurements
+        The causal (online) filter's estimates at the same instants as ``raw``.
+    spectrogram : dict of str to Spectrogram
+    detections : dict of str to (t_s, doppler_hz, snr_db) arrays
+        Every candidate that survived CFAR and line rejection.
+    instants_s : ndarray
+        The measurement grid.
+    """
+
+    measurements: DopplerMeasurements
+    raw: DopplerMeasurements
+    filtered: DopplerMeasurements
+    spectrogram: dict
+    detections: dict
+    instants_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+def _smooth_receiver(config, steps, results_by_t):
+    """Smoothed (t, f, snr) of one receiver from its tracker steps (batch)."""
+    c = config
+    # Group associated detections by track; confirmed tracks bring their history.
+    tracks = {}
+    for st in steps:
+        if st.track < 0:
+            continue
+        rows = tracks.setdefault(st.track, {})
+        for t, f, s in st.confirmed:
+            rows[round(t, 9)] = (t, f, s)
+        if np.isfinite(st.f_hz):
+            rows[round(st.t_s, 9)] = (st.t_s, st.f_hz, st.snr_db)
+    out_t, out_f, out_s = [], [], []
+    for rows in tracks.values():
+        items = sorted(rows.values())
+        t_meas = np.array([r[0] for r in items])
+        grid = np.round((t_meas - t_meas[0]) / c.hop_s).astype(int)
+        t_all = t_meas[0] + np.arange(grid[-1] + 1) * c.hop_s
+        z = np.full(len(t_all), np.nan)
+        snr = np.full(len(t_all), np.nan)
+        z[grid] = [r[1] for r in items]
+        snr[grid] = [r[2] for r in items]
+        sigma = np.where(np.isfinite(snr), measurement_sigma_hz(np.nan_to_num(snr, nan=0.0), c.window_s,
+                                                                c.meas_sigma_scale, c.meas_sigma_floor_hz), 1.0)
+        rate0 = np.polyfit(t_meas[:4], z[grid][:4], 1)[0] if len(items) >= 2 else 0.0
+        x0 = np.array([z[grid[0]], rate0])
+        P0 = np.diag([sigma[0] ** 2 * 4, (c.max_doppler_rate_hz_s / 2) ** 2])
+        xs, _ = rts_smooth(t_all, z, sigma, c.track_q_hz2_s3, x0, P0)
+        # Keep measured instants, and gaps short enough to fill.
+        measured = np.isfinite(z)
+        keep = measured.copy()
+        idx = np.flatnonzero(measured)
+        for a, b in zip(idx[:-1], idx[1:]):
+            if b - a > 1 and (b - a - 1) * c.hop_s <= c.fill_max_gap_s + 1e-9:
+                keep[a + 1:b] = True
+        for j in np.flatnonzero(keep):
+            t = t_all[j]
+            if measured[j]:
+                s = snr[j]
+            else:  # SNR of the CAF at the filled Doppler
+                res = results_by_t.get(round(t, 9))
+                s = 10 * np.log10(max(res.power_at(xs[j, 0]), 1e-300) / res.noise_at(xs[j, 0])) if res else 0.0
+            out_t.append(t)
+            out_f.append(xs[j, 0])
+            out_s.append(s)
+    return out_t, out_f, out_s
+
+
+def process_capture(capture_dir, config: FrontendConfig = FrontendConfig(), progress=False) -> FrontendResult:
+    """Run the front end over a whole capture (batch output, smoothed).
+
+    Parameters
+    ----------
+    capture_dir : path-like
+        Capture folder (site.json + SigMF recordings).
+    config : FrontendConfig
+    progress : bool
+        Show a progress bar (tqdm) on stderr.
+
+    Returns
+    -------
+    FrontendResult
+    """
+    capture = read_capture(capture_dir)
+    ids = [r.receiver_id for r in capture.recordings]
+    n_rx = len(ids)
+    steps = [[] for _ in range(n_rx)]
+    by_t = [{} for _ in range(n_rx)]
+    spec_t = [[] for _ in range(n_rx)]
+    spec_p = [[] for _ in range(n_rx)]
+    det = [([], [], []) for _ in range(n_rx)]
+    instants = []
+    doppler_axis = None
+    for k, t, results, frontends in _run(capture, config, progress):
+        instants.append(t)
+        if doppler_axis is None:
+            doppler_axis = [f.doppler[f.span] for f in frontends]
+        for i, res in results:
+            steps[i].append(res.step)
+            by_t[i][round(t, 9)] = res
+            spec_t[i].append(t)
+            spec_p[i].append(res.power_db)
+            det[i][0].extend([t] * len(res.doppler_hz))
+            det[i][1].extend(res.doppler_hz.tolist())
+            det[i][2].extend(res.snr_db.tolist())
+    rows_s, rows_raw, rows_filt = ([], [], [], []), ([], [], [], []), ([], [], [], [])
+    for i, rid in enumerate(ids):
+        t, f, s = _smooth_receiver(config, steps[i], by_t[i])
+        rows_s[0].extend(t); rows_s[1].extend([rid] * len(t)); rows_s[2].extend(f); rows_s[3].extend(s)
+        for st in steps[i]:
+            for tc, fc, sc in st.confirmed[:-1]:
+                rows_raw[0].append(tc); rows_raw[1].append(rid); rows_raw[2].append(fc); rows_raw[3].append(sc)
+            if np.isfinite(st.f_hz):
+                rows_raw[0].append(st.t_s); rows_raw[1].append(rid)
+                rows_raw[2].append(st.f_hz); rows_raw[3].append(st.snr_db)
+            if np.isfinite(st.filtered_hz):
+                rows_filt[0].append(st.t_s); rows_filt[1].append(rid)
+                rows_filt[2].append(st.filtered_hz); rows_filt[3].append(st.snr_db)
+    spectrogram = {rid: Spectrogram(np.array(spec_t[i]), doppler_axis[i],
+                                    np.array(spec_p[i]) if spec_p[i] else np.zeros((0, len(doppler_axis[i]))))
+                   for i, rid in enumerate(ids)}
+    detections = {rid: tuple(np.array(v) for v in det[i]) for i, rid in enumerate(ids)}
+
+    def dm(rows):
+        return DopplerMeasurements(np.array(rows[0], float), np.array(rows[1], str), np.array(rows[2], float),
+                                   np.array(rows[3], float))
+    return FrontendResult(dm(rows_s), dm(rows_raw), dm(rows_filt), spectrogram, detections, np.array(instants))
+
+
+def stream_capture(capture_dir, config: FrontendConfig = FrontendConfig(), progress=False):
+    """Online front end: per-instant batches in time order, causal filter only.
+
+    Yields
+    ------
+    t_s : float
+        The instant (window centre, capture clock), s.
+    receiver_ids : ndarray of str, shape (m,)
+        Receivers with a measurement at this instant (possibly none).
+    doppler_hz : ndarray, shape (m,)
+        The causal Kalman filter's Doppler after this instant's detection.
+    snr_db : ndarray, shape (m,)
+    """
+    capture = read_capture(capture_dir)
+    ids = np.array([r.receiver_id for r in capture.recordings])
+    for k, t, results, _ in _run(capture, config, progress):
+        sel = [(i, r.step) for i, r in results if np.isfinite(r.step.filtered_hz)]
+        yield (t, ids[[i for i, _ in sel]] if sel else np.zeros(0, dtype=ids.dtype),
+               np.array([s.filtered_hz for _, s in sel], dtype=float),
+               np.array([s.snr_db for _, s in sel], dtype=float))

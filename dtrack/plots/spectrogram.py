@@ -1,0 +1,53 @@
+"""Time-Doppler maps of the front end (the seed's Figs. 5 and 6)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def plot_spectrogram(path_png, spectrogram, detections, smoothed, receiver_id, truth_doppler=None):
+    """Draw one receiver's time-Doppler map with its Dopplers on top.
+
+    Parameters
+    ----------
+    path_png : path-like
+        Output PNG.
+    spectrogram : dtrack.frontend.Spectrogram
+        ``t_s`` (n,), ``doppler_hz`` (m,), ``power_db`` (n, m) over the noise floor.
+    detections : (t_s, doppler_hz) arrays
+        Detected Dopplers (before smoothing), drawn as dots.
+    smoothed : (t_s, doppler_hz) arrays
+        The front end's output, drawn as a line.
+    receiver_id : str
+    truth_doppler : (t_s, doppler_hz) arrays, optional
+        True window-mean Doppler, drawn dashed.
+    """
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s = spectrogram
+    fig, ax = plt.subplots(figsize=(9, 5), dpi=110)
+    if len(s.t_s):
+        dt = s.t_s[1] - s.t_s[0] if len(s.t_s) > 1 else 0.05
+        df = s.doppler_hz[1] - s.doppler_hz[0]
+        extent = (s.t_s[0] - dt / 2, s.t_s[-1] + dt / 2, s.doppler_hz[0] - df / 2, s.doppler_hz[-1] + df / 2)
+        vmax = float(np.percentile(s.power_db, 99.9))
+        im = ax.imshow(s.power_db.T, origin="lower", aspect="auto", extent=extent, cmap="viridis",
+                       vmin=0.0, vmax=max(vmax, 10.0), interpolation="nearest")
+        fig.colorbar(im, ax=ax, label="CAF power over noise floor (dB)")
+    if truth_doppler is not None:
+        ax.plot(truth_doppler[0], truth_doppler[1], "--", color="white", lw=1.0, label="truth (window mean)")
+    if detections is not None and len(detections[0]):
+        ax.plot(detections[0], detections[1], ".", color="red", ms=2.5, label="detections")
+    if smoothed is not None and len(smoothed[0]):
+        ax.plot(smoothed[0], smoothed[1], ".", color="orange", ms=1.5, label="smoothed track")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("bistatic Doppler (Hz)")
+    ax.set_title(f"receiver {receiver_id}: time-Doppler map")
+    if len(s.doppler_hz):
+        ax.set_ylim(s.doppler_hz[0], s.doppler_hz[-1])
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.6)
+    fig.tight_layout()
+    fig.savefig(path_png)
+    plt.close(fig)

@@ -1,0 +1,521 @@
+r"""IQ-level simulator: captures in the shared format from a :class:`Scenario`.
+
+For each illuminator an LTE-like OFDM downlink (:class:`LteLikeSource`) is
+synthesised *exactly* at the receivers' sample instants (every subcarrier
+evaluated at ``t - delay``), so fractional delays need no interpolation filter;
+for each receiver a reference channel and a surveillance channel are written
+as one 2-channel SigMF recording (:mod:`dtrack.io.capture`).
+
+Signal model of receiver ``i`` (capture clock ``t``, transmitted baseband
+``x``, carrier wavelength ``lam``, oscillator offset ``df_i``)::
+
+    ref(t)  = a_ref x(t - tau_d) + n_ref
+    surv(t) = a_leak x(t - tau_d)                      leaked direct path
+            + sum_c a_c x(t - tau_d - d_c / fs)         static clutter
+            + a_f g(t) x(t - tau_d - d_f / fs)          fluctuating clutter
+            + a_e(t) x(t - tau_e) exp(-j 2 pi R_e(t) / lam)   drone echo
+            + a_m(t) x(t - tau_m) exp(-j 2 pi R_m(t) / lam)   second mover
+            + n_surv
+    both channels * exp(j 2 pi df_i t)                  one oscillator
+
+with ``tau_d = |t_x - r| / c`` and ``R_e(t)`` the exact bistatic path length
+of the drone (:func:`dtrack.geometry.bistatic_range_m` on
+:meth:`Trajectory.position_at`, sampled every 0.1 ms and linearly
+interpolated: the error is below 1e-8 m).  The echo phase
+``exp(-j 2 pi R/lam)`` gives the Doppler ``-(1/lam) dR/dt`` of the contract.
+The echo's envelope delay is held constant over a chunk (0.1 s; it moves by a
+few ns, 1 % of a sample).  Static clutter sits on the sample grid (integer
+delays ``d_c``) so a canceller with integer taps can remove it; the drone and
+the mover are at their exact fractional delays.  The oscillator offset is
+common to both channels of a receiver (they share the local oscillator), so it
+cancels in ``surv * conj(ref)``; sampling-clock offsets are not modelled.
+
+Defaults (per sample, in the sampled band; noise power is 1 per channel):
+reference direct-path-to-noise 50 dB, leaked direct path 40 dB, static clutter
+30 dB in total over 6 paths at 1..8 samples, fluctuating clutter 10 dB with a
+Gaussian spectrum 0.3 Hz wide, drone echo -30 dB on average over the flight
+(scaled along the flight by the bistatic radar law ``1 / (R_tx R_rx)``),
+second mover (a car passing at 10 m/s) 10 dB stronger than the drone,
+oscillator offsets within +-1 ppm, start times within 20 ms.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from dtrack.geometry import C_MPS, bistatic_range_m
+from dtrack.io.capture import RecordingWriter, format_utc_datetime
+from dtrack.io.site import write_site
+from dtrack.sim.doppler import truth_of
+from dtrack.sim.scenarios import Scenario
+
+#: LTE numerology (normal cyclic prefix).
+SUBCARRIER_HZ = 15e3
+SLOT_S = 0.5e-3
+SYMBOLS_PER_SLOT = 7
+_CP_S = np.array([160.0] + [144.0] * 6) / 30.72e6
+_USEFUL_S = 1.0 / SUBCARRIER_HZ
+#: Start of each symbol (cyclic prefix included) within its slot, s.
+SYMBOL_START_S = np.concatenate([[0.0], np.cumsum(_CP_S + _USEFUL_S)[:-1]])
+
+#: Second movers the simulator knows.
+MOVERS = ("none", "car", "person")
+
+_SLOTS_PER_BLOCK = 200  # resource-grid content is drawn in blocks of 0.1 s
+
+
+@dataclass(frozen=True)
+class IqSimConfig:
+    """Parameters of the IQ-level simulator (powers relative to noise, per sample).
+
+    Attributes
+    ----------
+    sample_rate_hz : float
+        Complex sample rate of every recording, Hz; ``sample_rate_hz * 0.5 ms``
+        must be an integer (samples per LTE slot).
+    occupied_bandwidth_hz : float
+        Occupied bandwidth of the downlink, Hz; capped at 96 % of the sample
+        rate (2.4 MHz = 160 subcarriers at the default 2.5 MS/s).
+    datatype : str
+        ``ci16_le`` or ``cf32_le``.
+    duration_s : float
+        Length of the recordings, s; 0 means the flight's duration.
+    ref_dnr_db : float
+        Direct path to noise in the reference channel, dB.
+    leak_dnr_db : float
+        Leaked direct path to noise in the surveillance channel, dB.
+    clutter_cnr_db : float
+        Static clutter to noise in the surveillance channel (all paths), dB.
+    clutter_paths : int
+        Number of static clutter paths (distinct integer delays).
+    clutter_max_delay_samples : int
+        Largest clutter delay after the direct path, samples.
+    fluct_cnr_db : float
+        Fluctuating clutter to noise, dB (``-inf`` or below -200 disables).
+    fluct_bandwidth_hz : float
+        Standard deviation of its Gaussian Doppler spectrum, Hz.
+    echo_snr_db : float
+        Drone echo to noise, dB, mean power over the flight.
+    echo_range_law : bool
+        Scale the echo amplitude along the flight by ``1 / (R_tx R_rx)``.
+    mover : str
+        Second unwanted mover: ``none``, ``car`` (10 m/s along a road 30 m
+        south of the area, ground level) or ``person`` (1.4 m/s, 25 m north).
+    mover_snr_db : float
+        Mover echo to noise, dB, mean over its passage.
+    mover_start_s : float
+        When the mover enters the scene, s; negative means 35 % of the flight.
+    oscillator_ppm : float
+        Oscillator offsets are uniform in +- this, parts per million of the carrier.
+    start_jitter_s : float
+        Receivers start recording at uniform times in [0, this], s.
+    data_load : float
+        Fraction of resource blocks carrying data in each subframe.
+    adc_backoff_db : float
+        ``ci16`` only: rms of each channel below full scale, dB.
+    chunk_s : float
+        Generation chunk, s (bounds memory; a multiple of 0.5 ms).
+    truth_step_s : float
+        Row spacing of truth.csv, s.
+    """
+
+    sample_rate_hz: float = 2.5e6
+    occupied_bandwidth_hz: float = 2.4e6
+    datatype: str = "ci16_le"
+    duration_s: float = 0.0
+    ref_dnr_db: float = 50.0
+    leak_dnr_db: float = 40.0
+    clutter_cnr_db: float = 30.0
+    clutter_paths: int = 6
+    clutter_max_delay_samples: int = 8
+    fluct_cnr_db: float = 10.0
+    fluct_bandwidth_hz: float = 0.3
+    echo_snr_db: float = -30.0
+    echo_range_law: bool = True
+    mover: str = "car"
+    mover_snr_db: float = -20.0
+    mover_start_s: float = -1.0
+    oscillator_ppm: float = 1.0
+    start_jitter_s: float = 0.02
+    data_load: float = 0.7
+    adc_backoff_db: float = 15.0
+    chunk_s: float = 0.1
+    truth_step_s: float = 0.05
+
+
+# --------------------------------------------------------------------- source
+
+def _zadoff_chu_pss(root=25):
+    n = np.arange(62)
+    m = np.where(n < 31, n, n + 1)
+    return np.exp(-1j * np.pi * root * m * (m + 1) / 63)
+
+
+class LteLikeSource:
+    """An LTE-like OFDM downlink, synthesised at arbitrary sample instants.
+
+    Resource grid per 0.5 ms slot of 7 symbols (normal cyclic prefix), ``n_sc``
+    subcarriers at 15 kHz spacing around an empty DC subcarrier:
+
+    - cell reference signals on symbols 0 and 4, every 6th subcarrier
+      (staggered by 3), QPSK boosted by 3 dB, the same every 10 ms frame;
+    - control region (the first 2 symbols of each 1 ms subframe): QPSK, full;
+    - data: 16-QAM on a random ``data_load`` share of the 12-subcarrier
+      resource blocks per subframe;
+    - PSS (Zadoff-Chu, root 25) and an SSS-like +-1 sequence on symbols 6 and
+      5 of slots 0 and 10, on the central 62 subcarriers, with the rest of the
+      central 72 empty.
+
+    The 1 ms subframe and 5 ms sync periodicities of the power envelope are
+    what put the illuminator's ambiguity lines at multiples of 1 kHz and
+    200 Hz into a zero-delay CAF.
+
+    Parameters
+    ----------
+    sample_rate_hz, occupied_bandwidth_hz : float
+    seed : int
+        Seed of the random data; the grid of slot ``j`` depends only on
+        ``(seed, j)``, so any chunking gives the same signal.
+    data_load : float
+    """
+
+    def __init__(self, sample_rate_hz, occupied_bandwidth_hz, seed, data_load=0.7):
+        self.fs = float(sample_rate_hz)
+        slot = self.fs * SLOT_S
+        if abs(slot - round(slot)) > 1e-6:
+            raise ValueError(f"sample_rate_hz * 0.5 ms must be an integer, got {slot}")
+        self.slot_samples = int(round(slot))
+        occupied = min(occupied_bandwidth_hz, 0.96 * self.fs)
+        half = int(occupied / SUBCARRIER_HZ) // 2
+        if half < 1:
+            raise ValueError("occupied bandwidth too small for one subcarrier pair")
+        self.subcarrier = np.concatenate([np.arange(-half, 0), np.arange(1, half + 1)])
+        self.n_sc = len(self.subcarrier)
+        self.seed = int(seed)
+        self.data_load = float(data_load)
+        self._cache = {}
+        self._fixed = self._fixed_signals()
+        self.gain = 1.0
+        probe = self.synthesize(0, 20 * self.slot_samples, 0.0)
+        self.gain = 1.0 / np.sqrt(np.mean(np.abs(probe) ** 2))
+
+    def _fixed_signals(self):
+        """CRS values per (slot in frame, symbol) and sync sequences."""
+        rng = np.random.default_rng(2026)
+        crs = (rng.choice([-1, 1], size=(20, 2, self.n_sc)) + 1j * rng.choice([-1, 1], size=(20, 2, self.n_sc)))
+        centre = np.argsort(np.abs(self.subcarrier), kind="stable")
+        c72 = np.sort(centre[:min(72, self.n_sc)])
+        k62 = np.sort(centre[:min(62, self.n_sc)])
+        pss = _zadoff_chu_pss()[(np.arange(len(k62)) + (62 - len(k62)) // 2)]
+        sss = rng.choice([-1.0, 1.0], size=(2, len(k62)))
+        return {"crs": crs, "c72": c72, "k62": k62, "pss": pss, "sss": sss}
+
+    def _grid_block(self, block):
+        """Resource grid of slots ``[block*200, (block+1)*200)``: (200, 7, n_sc)."""
+        if block in self._cache:
+            return self._cache[block]
+        rng = np.random.default_rng([self.seed, int(block) + (1 << 40)])
+        n, n_sc = _SLOTS_PER_BLOCK, self.n_sc
+        qam = (rng.integers(0, 4, size=(n, SYMBOLS_PER_SLOT, n_sc)) * 2 - 3
+               + 1j * (rng.integers(0, 4, size=(n, SYMBOLS_PER_SLOT, n_sc)) * 2 - 3)) / np.sqrt(10.0)
+        n_rb = int(np.ceil(n_sc / 12))
+        used = rng.random((n // 2, n_rb)) < self.data_load          # per subframe
+        used = np.repeat(np.repeat(used, 2, axis=0), 12, axis=1)[:, :n_sc]
+        grid = qam * used[:, None, :]
+        slots = block * _SLOTS_PER_BLOCK + np.arange(n)
+        in_frame = slots % 20
+        even = (in_frame % 2) == 0
+        ctrl = (rng.choice([-1, 1], size=(n, 2, n_sc)) + 1j * rng.choice([-1, 1], size=(n, 2, n_sc))) / np.sqrt(2)
+        grid[even, :2, :] = ctrl[even]
+        f = self._fixed
+        idx = np.arange(n_sc)
+        for j, (sym, shift) in enumerate(((0, 0), (4, 3))):
+            pilots = (idx + shift) % 6 == 0
+            grid[:, sym, pilots] = f["crs"][in_frame, j][:, pilots]   # |.|^2 = 2: +3 dB
+        for which, slot_in_frame in enumerate((0, 10)):
+            rows = in_frame == slot_in_frame
+            for sym in (5, 6):
+                g = grid[rows, sym]
+                g[:, f["c72"]] = 0.0
+                g[:, f["k62"]] = f["pss"] if sym == 6 else f["sss"][which]
+                grid[rows, sym] = g
+        grid = grid.astype(np.complex64)
+        if len(self._cache) > 3:
+            self._cache.pop(next(iter(self._cache)))
+        self._cache[block] = grid
+        return grid
+
+    def _grid(self, first_slot, n_slots):
+        b0 = first_slot // _SLOTS_PER_BLOCK
+        b1 = (first_slot + n_slots - 1) // _SLOTS_PER_BLOCK
+        full = np.concatenate([self._grid_block(b) for b in range(b0, b1 + 1)], axis=0)
+        off = first_slot - b0 * _SLOTS_PER_BLOCK
+        return full[off:off + n_slots]
+
+    def synthesize(self, m0: int, n: int, delay_s: float) -> np.ndarray:
+        """Samples ``x(m / fs - delay_s)`` for ``m`` in ``[m0, m0 + n)``.
+
+        Each sample is the exact sum of its OFDM symbol's subcarriers (the
+        cyclic prefix is the same sum at negative times), so any delay,
+        fractional or not, is exact.  ``m0 = 0`` is the start of slot 0.
+
+        Returns
+        -------
+        ndarray of complex64, shape (n,)
+            Unit mean power.
+        """
+        S = self.slot_samples
+        p = np.arange(S)
+        t_in = p / self.fs - delay_s
+        shift = np.floor(t_in / SLOT_S).astype(int)                 # slot offset (usually 0 or -1)
+        u = t_in - shift * SLOT_S
+        sym = np.searchsorted(SYMBOL_START_S, u, side="right") - 1
+        v = u - SYMBOL_START_S[sym] - _CP_S[sym]                     # time since the useful part began
+        j0 = m0 // S
+        j1 = -(-(m0 + n) // S)
+        n_slots = j1 - j0
+        lo = int(shift.min())
+        grid = self._grid(j0 + lo, n_slots - lo + 1) if j0 + lo >= 0 else None
+        if grid is None:  # before slot 0: the signal is silent
+            pad = -(j0 + lo)
+            g = self._grid(0, n_slots - lo + 1 - pad)
+            grid = np.concatenate([np.zeros((pad,) + g.shape[1:], np.complex64), g])
+        out = np.empty((n_slots, S), dtype=np.complex64)
+        freq = 2j * np.pi * SUBCARRIER_HZ * self.subcarrier
+        for sh in np.unique(shift):
+            for s in range(SYMBOLS_PER_SLOT):
+                sel = np.flatnonzero((shift == sh) & (sym == s))
+                if sel.size == 0:
+                    continue
+                basis = np.exp(np.outer(v[sel], freq)).astype(np.complex64)   # (n_g, n_sc)
+                rows = grid[sh - lo: sh - lo + n_slots, s, :]                 # (n_slots, n_sc)
+                out[:, sel] = rows @ basis.T
+        flat = out.reshape(-1)[m0 - j0 * S: m0 - j0 * S + n]
+        return flat * np.complex64(self.gain)
+
+
+# ------------------------------------------------------------------- movers
+
+def mover_trajectory(kind: str, duration_s: float):
+    """Path of the second mover: ``(position_at(t) -> (..., 3), t_start, t_end)``
+    in mover-local time (0 when it enters the scene)."""
+    if kind == "car":
+        start, vel = np.array([-60.0, -30.0, 1.0]), np.array([10.0, 0.0, 0.0])
+        length = 12.0
+    elif kind == "person":
+        start, vel = np.array([-14.0, 25.0, 1.2]), np.array([1.4, 0.0, 0.0])
+        length = 20.0
+    else:
+        raise ValueError(f"unknown mover {kind!r}; choose from {', '.join(MOVERS)}")
+    length = min(length, duration_s)
+
+    def position_at(t):
+        t = np.asarray(t, dtype=float)
+        return start + np.clip(t, 0.0, length)[..., None] * vel
+    return position_at, length
+
+
+def _raised_ramp(t, start, end, ramp_s=0.5):
+    """Smooth 0 -> 1 -> 0 gate: the mover enters and leaves the beam."""
+    up = np.clip((t - start) / ramp_s, 0.0, 1.0)
+    down = np.clip((end - t) / ramp_s, 0.0, 1.0)
+    return np.sin(0.5 * np.pi * np.minimum(up, down)) ** 2
+
+
+def _gaussian_process(rng, n, rate_hz, sigma_hz):
+    """Unit-power complex process with a Gaussian Doppler spectrum (std sigma_hz)."""
+    w = rng.standard_normal(n) + 1j * rng.standard_normal(n)
+    f = np.fft.fftfreq(n, 1.0 / rate_hz)
+    g = np.fft.ifft(np.fft.fft(w) * np.exp(-0.25 * (f / sigma_hz) ** 2))
+    return g / np.sqrt(np.mean(np.abs(g) ** 2))
+
+
+# --------------------------------------------------------------- simulation
+
+def _db(x):
+    return 10.0 ** (x / 20.0)
+
+
+def write_iq_capture(out_dir, scenario: Scenario, config: IqSimConfig = IqSimConfig(), progress=False):
+    """Simulate a scenario at IQ level and write its capture folder.
+
+    Writes ``site.json``, one ``<receiver>.sigmf-meta/-data`` pair per
+    receiver, ``truth.csv`` and ``sim.json`` (the drawn parameters, for
+    evaluation).
+
+    Returns
+    -------
+    dict
+        Facts of the capture (paths, duration, sample rate, offsets).
+    """
+    c = config
+    if c.datatype not in ("ci16_le", "cf32_le"):
+        raise ValueError("datatype must be ci16_le or cf32_le")
+    if c.mover not in MOVERS:
+        raise ValueError(f"unknown mover {c.mover!r}; choose from {', '.join(MOVERS)}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    site, flight, rng = scenario.build()
+    fs = float(c.sample_rate_hz)
+    duration = float(c.duration_s) if c.duration_s > 0 else flight.duration_s
+    n_total = int(round(duration * fs))
+    rx_m, tx_m, lam = site.receiver_arrays()
+    n_rx = len(site.receivers)
+
+    # Everything random is drawn here, in a fixed order.
+    source_seeds = {ill: int(rng.integers(0, 2**62)) for ill in site.illuminators}
+    offsets = np.round(rng.uniform(0.0, c.start_jitter_s, n_rx) * fs).astype(int)
+    offsets -= offsets.min()
+    osc_hz = rng.uniform(-1, 1, n_rx) * c.oscillator_ppm * 1e-6 * np.array(
+        [site.illuminator_of(r).carrier_hz for r in site.receivers])
+    osc_phase = rng.uniform(0, 2 * np.pi, n_rx)
+    kmax = int(c.clutter_max_delay_samples)
+    clutter = []
+    for i in range(n_rx):
+        delays = np.sort(rng.choice(np.arange(1, kmax + 1), size=min(c.clutter_paths, kmax), replace=False))
+        power = np.exp(-delays / 3.0)
+        amp = np.sqrt(power / power.sum() * 10 ** (c.clutter_cnr_db / 10))
+        amp = amp * np.exp(2j * np.pi * rng.random(len(delays)))
+        clutter.append((delays, amp))
+    fluct_on = c.fluct_cnr_db > -200
+    fluct_rate = 100.0
+    n_fl = int(np.ceil(duration * fluct_rate)) + 2
+    fluct = [(_gaussian_process(rng, n_fl, fluct_rate, c.fluct_bandwidth_hz), int(rng.integers(1, 4)))
+             for _ in range(n_rx)]
+    leak_phase = np.exp(2j * np.pi * rng.random(n_rx))
+    mover_start = c.mover_start_s if c.mover_start_s >= 0 else 0.35 * duration
+    if c.mover != "none":
+        mover_pos, mover_len = mover_trajectory(c.mover, duration)
+    noise_seed = int(rng.integers(0, 2**62))
+
+    sources = {ill: LteLikeSource(fs, c.occupied_bandwidth_hz, source_seeds[ill], c.data_load)
+               for ill in site.illuminators}
+
+    # Path lengths on a 0.1 ms grid (linear interpolation error < 1e-8 m).
+    grid_dt = 1e-4
+    t_grid = np.arange(0.0, duration + 2 * grid_dt, grid_dt)
+    r_echo = bistatic_range_m(flight.position_at(np.clip(t_grid, 0, flight.duration_s))[None],
+                              tx_m[:, None], rx_m[:, None])                          # (n_rx, n_grid)
+    if c.echo_range_law:
+        pos = flight.position_at(np.clip(t_grid, 0, flight.duration_s))
+        law = 1.0 / (np.linalg.norm(pos[None] - tx_m[:, None], axis=-1)
+                     * np.linalg.norm(pos[None] - rx_m[:, None], axis=-1))
+        law = law / np.sqrt(np.mean(law ** 2, axis=1, keepdims=True))
+    else:
+        law = np.ones_like(r_echo)
+    a_echo = _db(c.echo_snr_db) * law
+    if c.mover != "none":
+        mpos = mover_pos(t_grid - mover_start)
+        r_mover = bistatic_range_m(mpos[None], tx_m[:, None], rx_m[:, None])
+        gate = _raised_ramp(t_grid, mover_start, mover_start + mover_len)
+        mlaw = 1.0 / (np.linalg.norm(mpos[None] - tx_m[:, None], axis=-1)
+                      * np.linalg.norm(mpos[None] - rx_m[:, None], axis=-1))
+        active = gate > 0.5
+        norm = np.sqrt(np.mean(mlaw[:, active] ** 2, axis=1, keepdims=True)) if active.any() else 1.0
+        a_mover = _db(c.mover_snr_db) * mlaw / norm * gate
+    tau_direct = np.linalg.norm(tx_m - rx_m, axis=1) / C_MPS
+
+    base_time = datetime(2026, 3, 14, 10, 0, 0, tzinfo=timezone.utc)
+    writers = []
+    for i, rx in enumerate(site.receivers):
+        ill = site.illuminator_of(rx)
+        rms_ref = np.sqrt(10 ** (c.ref_dnr_db / 10) + 1)
+        rms_surv = np.sqrt(10 ** (c.leak_dnr_db / 10) + 10 ** (c.clutter_cnr_db / 10)
+                           + (10 ** (c.fluct_cnr_db / 10) if fluct_on else 0) + 1)
+        full = 32767 * _db(-c.adc_backoff_db)
+        writers.append(RecordingWriter(out / rx.recording, c.datatype, fs, ill.carrier_hz,
+                                       format_utc_datetime(base_time, offsets[i] / fs),
+                                       scale=(full / rms_ref, full / rms_surv),
+                                       description=f"dtrack IQ simulation, receiver {rx.id}"))
+
+    chunk = max(int(round(c.chunk_s / SLOT_S)), 1) * sources[next(iter(sources))].slot_samples
+    noise_rng = np.random.default_rng(noise_seed)
+    a_ref, a_leak, a_fl = _db(c.ref_dnr_db), _db(c.leak_dnr_db), _db(c.fluct_cnr_db)
+    starts = range(0, n_total, chunk)
+    if progress:
+        from tqdm import tqdm
+        starts = tqdm(starts, desc="simulate", unit="chunk")
+    for m0 in starts:
+        for i, rx in enumerate(site.receivers):
+            n_rec = n_total - offsets[i]
+            k0 = m0                                  # receiver sample index
+            n = min(chunk, n_rec - k0)
+            if n <= 0:
+                continue
+            g0 = offsets[i] + k0                     # global sample index
+            t = (g0 + np.arange(n)) / fs              # capture clock, s
+            src = sources[rx.illuminator]
+            xd = src.synthesize(g0 - kmax, n + kmax, tau_direct[i])
+            direct = xd[kmax:]
+            ref = a_ref * direct
+            surv = (a_leak * leak_phase[i]) * direct
+            for d, a in zip(*clutter[i]):
+                surv = surv + a * xd[kmax - d: kmax - d + n]
+            if fluct_on:
+                proc, d = fluct[i]
+                g = np.interp(t * fluct_rate, np.arange(n_fl), proc.real) + 1j * np.interp(
+                    t * fluct_rate, np.arange(n_fl), proc.imag)
+                surv = surv + (a_fl * g).astype(np.complex64) * xd[kmax - d: kmax - d + n]
+            # Drone echo: exact carrier phase per sample, envelope delay per chunk.
+            r_t = np.interp(t, t_grid, r_echo[i])
+            amp = np.interp(t, t_grid, a_echo[i])
+            echo = src.synthesize(g0, n, float(r_t.mean() / C_MPS))
+            surv = surv + (amp * np.exp(-2j * np.pi * r_t / lam[i])).astype(np.complex64) * echo
+            if c.mover != "none":
+                amp_m = np.interp(t, t_grid, a_mover[i])
+                if amp_m.max() > 0:
+                    r_m = np.interp(t, t_grid, r_mover[i])
+                    mv = src.synthesize(g0, n, float(r_m.mean() / C_MPS))
+                    surv = surv + (amp_m * np.exp(-2j * np.pi * r_m / lam[i])).astype(np.complex64) * mv
+            osc = np.exp(1j * (2 * np.pi * osc_hz[i] * t + osc_phase[i])).astype(np.complex64)
+            noise = noise_rng.standard_normal((4, n), dtype=np.float32) * np.float32(np.sqrt(0.5))
+            ref = ref * osc + (noise[0] + 1j * noise[1])
+            surv = surv * osc + (noise[2] + 1j * noise[3])
+            writers[i].write(ref.astype(np.complex64), surv.astype(np.complex64))
+    clipped = {}
+    for i, w in enumerate(writers):
+        w.close()
+        clipped[site.receivers[i].id] = w.clipped
+    write_site(out / "site.json", site)
+    from dtrack.io.tables import write_truth
+    write_truth(out / "truth.csv", truth_of(flight, c.truth_step_s, planar=False))
+    info = {
+        "case": str(out),
+        "scenario": asdict(scenario),
+        "config": asdict(c),
+        "duration_s": duration,
+        "sample_rate_hz": fs,
+        "receivers": site.receiver_ids,
+        "start_offsets_s": (offsets / fs).tolist(),
+        "oscillator_offsets_hz": osc_hz.tolist(),
+        "mover_start_s": mover_start if c.mover != "none" else None,
+        "clipped_samples": clipped,
+    }
+    (out / "sim.json").write_text(json.dumps(info, indent=2) + "\n", encoding="utf-8")
+    return info
+
+
+def read_sim_info(capture_dir):
+    """The ``sim.json`` of a simulated capture, with its Scenario and config rebuilt."""
+    info = json.loads((Path(capture_dir) / "sim.json").read_text(encoding="utf-8"))
+    return info, Scenario(**info["scenario"]), IqSimConfig(**info["config"])
+
+
+def mover_dopplers_hz(site, info, config: IqSimConfig, t_s, window_s):
+    """Window-mean Doppler of the second mover (n_rx, n_t), NaN where absent."""
+    if config.mover == "none":
+        return np.full((len(site.receivers), len(t_s)), np.nan)
+    rx, tx, lam = site.receiver_arrays()
+    pos, length = mover_trajectory(config.mover, info["duration_s"])
+    start = info["mover_start_s"]
+    t = np.asarray(t_s, dtype=float)
+    r0 = bistatic_range_m(pos(t - window_s / 2 - start)[None], tx[:, None], rx[:, None])
+    r1 = bistatic_range_m(pos(t + window_s / 2 - start)[None], tx[:, None], rx[:, None])
+    f = -(r1 - r0) / (lam[:, None] * window_s)
+    present = (t > start + 0.5) & (t < start + length - 0.5)
+    return np.where(present[None], f, np.nan)
