@@ -253,8 +253,9 @@ def _lm_batch(problem: _Problem, y, max_iterations):
         nu[good] = 2.0
         mu[bad] *= nu[bad]
         nu[bad] *= 2.0
-        small_step = np.linalg.norm(step[ok].reshape(ok.sum(), -1), axis=1) < 1e-8 * (
-            1.0 + np.linalg.norm(y[good].reshape(len(good), -1), axis=1))
+        n_state = step[0].size
+        small_step = np.linalg.norm(step[ok].reshape(-1, n_state), axis=1) < 1e-8 * (
+            1.0 + np.linalg.norm(y[good].reshape(-1, n_state), axis=1))
         active[good[(decrease <= 1e-10 * cost[good]) | small_step]] = False
         active[bad[mu[bad] > 1e12]] = False
     return y, cost, iterations
