@@ -49,6 +49,8 @@ from dtrack import geometry
 from dtrack.backend.models import predict_doppler
 from factors.keys import P, V
 
+_ZERO3 = np.zeros(3)
+
 #: Robust losses understood by :func:`noise_model`.
 ROBUST_LOSSES = ("none", "huber", "cauchy")
 
@@ -91,7 +93,7 @@ def guarded_jacobian(jacobian, rows: int, cols: int) -> np.ndarray:
         j = j.reshape(rows, cols)
     if j.shape != (rows, cols):
         raise ValueError(f"Jacobian of shape {j.shape} where ({rows}, {cols}) is required")
-    if not np.all(np.isfinite(j)):
+    if not np.isfinite(j.sum()):
         raise ValueError("Jacobian has non-finite entries")
     return j
 
@@ -166,17 +168,21 @@ def doppler_error(measured_hz: float, geom: DopplerGeometry, start_offset_s: flo
     jacobians : list of ndarray, shape (1, dim), one per key
     """
     d = geom.dim
-    vals = [np.asarray(x, dtype=float) for x in variables]
+    vals = variables
+    for x in vals:
+        if len(x) != d:
+            raise ValueError(f"variable of size {len(x)} where the factor expects {d}")
 
     def lifted(role):
         i = layout.slot[role]
         if i < 0:
-            return np.zeros(3)
+            return _ZERO3
         x = vals[i]
         if d == 2:
-            # positions (roles 0, 2) get the altitude, velocities (1, 3) zero climb
-            return geometry.lift_planar(x, geom.altitude_m) if role in (0, 2) else \
-                geometry.lift_planar_velocity(x)
+            # positions (roles 0, 2) at the known altitude, velocities (1, 3) level
+            # (geometry.lift_planar / lift_planar_velocity, written out: this runs
+            # in every GTSAM callback)
+            return np.array([x[0], x[1], geom.altitude_m if role in (0, 2) else 0.0])
         return x
 
     p_a, v_a, p_b, v_b = lifted(0), lifted(1), lifted(2), lifted(3)
@@ -184,11 +190,12 @@ def doppler_error(measured_hz: float, geom: DopplerGeometry, start_offset_s: flo
         p_b, v_b = p_a, v_a
     h, terms = predict_doppler(p_a, v_a, p_b, v_b, start_offset_s, end_offset_s,
                                geom.illuminator_m, geom.receiver_m, geom.wavelength_m, geom.window_s)
-    jac = [np.zeros(d) for _ in layout.keys]
+    jac = [None] * len(layout.keys)
     for role, term in enumerate(terms):
         i = layout.slot[role]
         if i >= 0:
-            jac[i] = jac[i] + geometry.planar(term) if d == 2 else jac[i] + term
+            t = term[:d]
+            jac[i] = t if jac[i] is None else jac[i] + t
     return np.array([float(h) - measured_hz]), [j.reshape(1, d) for j in jac]
 
 

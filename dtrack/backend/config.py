@@ -42,6 +42,10 @@ class BackendConfig:
         Threshold of the robust loss, in sigmas.
     lag_s : float
         Lag of the online fixed-lag smoother, s.
+    relinearize_threshold : float
+        Online: iSAM2 relinearises a variable when its update exceeds this
+        (m, m/s); higher is faster per step, lower follows the nonlinearity
+        more closely.
     startup_s : float
         Online start-up: seconds of Dopplers buffered for the initialiser
         before the first causal estimate.
@@ -75,7 +79,8 @@ class BackendConfig:
     window_s: float = 0.5
     robust: str = "huber"
     robust_k: float = 1.345
-    lag_s: float = 2.0
+    lag_s: float = 1.0
+    relinearize_threshold: float = 0.03
     startup_s: float = 4.0
     init_grid_m: float = 2.0
     init_margin_m: float = 20.0
@@ -98,7 +103,7 @@ class BackendConfig:
         if self.robust not in ROBUST_LOSSES:
             bad("robust", f"expected one of {', '.join(ROBUST_LOSSES)}, got {self.robust!r}")
         for name in ("noise_hz", "accel_psd_m2ps3", "robust_k", "lag_s", "init_grid_m",
-                     "init_horizon_s", "recheck_s"):
+                     "init_horizon_s", "recheck_s", "relinearize_threshold"):
             if not getattr(self, name) > 0:
                 bad(name, f"expected a positive number, got {getattr(self, name)}")
         for name in ("window_s", "startup_s", "init_margin_m", "hypothesis_delta",

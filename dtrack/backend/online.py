@@ -157,7 +157,7 @@ class OnlineTracker:
 
     def _isam_params(self):
         p = gtsam.ISAM2Params()
-        p.setRelinearizeThreshold(0.01)
+        p.setRelinearizeThreshold(self.config.relinearize_threshold)
         p.relinearizeSkip = 1
         return p
 
