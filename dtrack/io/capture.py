@@ -358,15 +358,15 @@ class RecordingWriter:
 
         self._fh.close()
         info = {
-            SigMFFile.DATATYPE_KEY: self.datatype,
-            SigMFFile.SAMPLE_RATE_KEY: self.sample_rate_hz,
-            SigMFFile.NUM_CHANNELS_KEY: NUM_CHANNELS,
-            SigMFFile.DESCRIPTION_KEY: self.description or "dtrack recording: ch0 reference, ch1 surveillance",
+            "core:datatype": self.datatype,
+            "core:sample_rate": self.sample_rate_hz,
+            "core:num_channels": NUM_CHANNELS,
+            "core:description": self.description or "dtrack recording: ch0 reference, ch1 surveillance",
         }
         info.update(extra_global or {})
         sf = SigMFFile(global_info=info, skip_checksum=True)
-        sf.add_capture(0, metadata={SigMFFile.FREQUENCY_KEY: self.frequency_hz,
-                                    SigMFFile.DATETIME_KEY: self.datetime_utc})
+        sf.add_capture(0, metadata={"core:frequency": self.frequency_hz,
+                                    "core:datetime": self.datetime_utc})
         meta = self.base.with_suffix(".sigmf-meta")
         with open(meta, "w", encoding="utf-8") as fh:
             fh.write(sf.dumps(pretty=True) + "\n")

@@ -242,7 +242,9 @@ class LteLikeSource:
             for sym in (5, 6):
                 g = grid[rows, sym]
                 g[:, f["c72"]] = 0.0
-                g[:, f["k62"]] = f["pss"] if sym == 6 else f["sss"][which]
+                # Sync signals boosted by 3 dB (an operator setting): the 5 ms
+                # power pattern, i.e. the 200 Hz lines, at any bandwidth.
+                g[:, f["k62"]] = np.sqrt(2.0) * (f["pss"] if sym == 6 else f["sss"][which])
                 grid[rows, sym] = g
         grid = grid.astype(np.complex64)
         if len(self._cache) > 3:

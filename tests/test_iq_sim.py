@@ -1,0 +1,106 @@
+"""IQ-level simulator: exact OFDM synthesis, delays, Doppler sign, reproducibility."""
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from dtrack.frontend.caf import zero_delay_caf
+from dtrack.frontend.cancel import cancel_clutter
+from dtrack.io.capture import read_capture
+from dtrack.sim import Scenario
+from dtrack.sim.doppler import mean_dopplers_hz
+from dtrack.sim.iq import SYMBOL_START_S, IqSimConfig, LteLikeSource, write_iq_capture
+
+
+def test_synthesis_equals_ifft_ofdm():
+    # At 1.92 MS/s the LTE numerology is integral (128-point IFFT, CP 10/9):
+    # the exact subcarrier sum must equal textbook CP-OFDM.
+    src = LteLikeSource(1.92e6, 1.08e6, seed=3)
+    slot = src.synthesize(960 * 4, 960, 0.0) / src.gain
+    grid = src._grid(4, 1)[0]
+    cp = [10] + [9] * 6
+    pieces = []
+    for s in range(7):
+        spec = np.zeros(128, complex)
+        spec[src.subcarrier % 128] = grid[s]
+        sym = np.fft.ifft(spec) * 128
+        pieces.append(np.concatenate([sym[-cp[s]:], sym]))
+    np.testing.assert_allclose(slot, np.concatenate(pieces), atol=2e-4 * np.abs(slot).max())
+    assert SYMBOL_START_S[-1] == pytest.approx((138 + 5 * 137) / 1.92e6)
+
+
+def test_delays_are_exact_and_chunking_is_invisible():
+    src = LteLikeSource(250e3, 2.4e6, seed=5)
+    a = src.synthesize(5000, 3000, 3 / 250e3)
+    b = src.synthesize(5000 - 3, 3000, 0.0)
+    np.testing.assert_allclose(a, b, atol=1e-5)
+    whole = src.synthesize(0, 90000, 1.7e-6)
+    parts = np.concatenate([src.synthesize(m, 30000, 1.7e-6) for m in (0, 30000, 60000)])
+    np.testing.assert_array_equal(whole, parts)
+    assert np.mean(np.abs(whole) ** 2) == pytest.approx(1.0, rel=0.05)
+
+
+def test_lte_power_envelope_has_ambiguity_lines():
+    src = LteLikeSource(250e3, 2.4e6, seed=1)
+    x = src.synthesize(0, 250000, 0.0)                      # 1 s
+    blocks = (np.abs(x) ** 2).reshape(-1, 25).sum(1)          # 0.1 ms
+    f = np.fft.fftfreq(len(blocks), 0.1e-3)
+    p = np.abs(np.fft.fft(blocks - blocks.mean())) ** 2
+    floor = np.median(p)
+    for line_hz in (1000.0, 200.0):
+        assert p[np.argmin(np.abs(f - line_hz))] > 10 * floor   # > 10 dB up
+
+
+@pytest.fixture(scope="module")
+def clean_capture(tmp_path_factory):
+    out = tmp_path_factory.mktemp("iq") / "clean"
+    cfg = IqSimConfig(sample_rate_hz=100e3, duration_s=2.0, mover="none", fluct_cnr_db=-300.0,
+                      echo_snr_db=-10.0, datatype="cf32_le")
+    info = write_iq_capture(out, Scenario("L", "paper", seed=4), cfg)
+    return out, info
+
+
+def test_echo_doppler_matches_contract_sign(clean_capture):
+    out, info = clean_capture
+    cap = read_capture(out)
+    site, flight, _ = Scenario("L", "paper", seed=4).build()
+    for i, rec in enumerate(cap.recordings):
+        fs = rec.sample_rate_hz
+        n0 = int(round((0.5 - rec.start_s) * fs))
+        n = int(0.5 * fs)
+        ref, surv = rec.read(n0, n)
+        hist = rec.read(n0 - 16, 16)[0]
+        e, _ = cancel_clutter(ref, surv, 10, history=hist)
+        dop, power = zero_delay_caf(e, ref, fs, nfft=1 << 22)
+        band = np.abs(dop) < 150
+        band &= np.abs(dop) > 3
+        f_peak = dop[band][np.argmax(power[band])]
+        truth = mean_dopplers_hz(site, flight, [0.75], 0.5)[i, 0]
+        assert f_peak == pytest.approx(truth, abs=0.15), rec.receiver_id
+
+
+def test_capture_layout_and_reproducibility(clean_capture, tmp_path):
+    out, info = clean_capture
+    assert {p.name for p in out.iterdir()} >= {"site.json", "truth.csv", "sim.json", "rx1.sigmf-meta",
+                                               "rx1.sigmf-data", "rx3.sigmf-data"}
+    cap = read_capture(out)
+    assert len({r.start_s for r in cap.recordings}) == 3                # different start times
+    assert len(set(info["oscillator_offsets_hz"])) == 3
+    again = tmp_path / "again"
+    write_iq_capture(again, Scenario("L", "paper", seed=4), IqSimConfig(**json.loads(
+        (out / "sim.json").read_text())["config"]))
+    digest = [hashlib.sha256((d / "rx2.sigmf-data").read_bytes()).hexdigest() for d in (out, again)]
+    assert digest[0] == digest[1]
+
+
+def test_oscillator_offset_is_common_to_both_channels(clean_capture):
+    out, info = clean_capture
+    rec = read_capture(out).recordings[0]
+    ref, surv = rec.read(0, 50000)
+    # The leaked direct path dominates surv: surv*conj(ref) has no oscillator
+    # rotation, while ref alone rotates at the offset.
+    prod = surv * np.conj(ref)
+    phase_drift = np.angle(prod[40000:].mean() / prod[:10000].mean())
+    assert abs(phase_drift) < 0.05
