@@ -54,6 +54,9 @@ class BackendConfig:
     init_margin_m : float
         Margin added around the receivers' bounding box for the initialiser's
         region, m.
+    region_wall_m : float
+        Soft wall of the region prior that ranks local minima: a minimum whose
+        track leaves the initialiser's region by ``e`` pays ``(e/wall)^2 / 2``.
     init_keep : int
         Candidates the initialiser refines.
     init_horizon_s : float
@@ -84,10 +87,11 @@ class BackendConfig:
     startup_s: float = 4.0
     init_grid_m: float = 2.0
     init_margin_m: float = 20.0
+    region_wall_m: float = 5.0
     init_keep: int = 6
     init_horizon_s: float = 6.0
     hypothesis_delta: float = 15.0
-    recheck_s: float = 1.0
+    recheck_s: float = 0.25
     recheck_until_s: float = 60.0
     max_iterations: int = 50
     chi2_confidence: float = 0.999
@@ -103,7 +107,7 @@ class BackendConfig:
         if self.robust not in ROBUST_LOSSES:
             bad("robust", f"expected one of {', '.join(ROBUST_LOSSES)}, got {self.robust!r}")
         for name in ("noise_hz", "accel_psd_m2ps3", "robust_k", "lag_s", "init_grid_m",
-                     "init_horizon_s", "recheck_s", "relinearize_threshold"):
+                     "init_horizon_s", "recheck_s", "relinearize_threshold", "region_wall_m"):
             if not getattr(self, name) > 0:
                 bad(name, f"expected a positive number, got {getattr(self, name)}")
         for name in ("window_s", "startup_s", "init_margin_m", "hypothesis_delta",

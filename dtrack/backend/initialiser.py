@@ -16,7 +16,8 @@ receivers cover, derived from the site (never from the truth):
    Dopplers than velocity components it measures how well a start explains
    the data.
 3. The ``init_keep`` best distinct candidates are refined by
-   Levenberg-Marquardt on the horizon's graph; the lowest final cost wins.
+   Levenberg-Marquardt on the horizon's graph; the lowest final cost plus
+   :func:`region_penalty` wins (distinct minima are kept, best first).
 4. :func:`chi_square_test` of a final cost says whether a solution is
    trustworthy.
 """
@@ -56,6 +57,20 @@ def search_region(site, dim: int, margin_m: float):
         lo = np.append(lo, 0.0)
         hi = np.append(hi, top)
     return lo, hi
+
+
+def region_penalty(x, lo, hi, dim: int, wall_m: float) -> float:
+    """Soft prior that the target flies in the region the receivers cover.
+
+    ``1/2 (e / wall_m)^2`` with ``e`` the largest distance of any state's
+    position outside the box ``[lo, hi]`` (0 inside), in cost units.  It only
+    ranks local minima of the same data (it never enters a solve), so a
+    minimum that wandered far outside the site does not win a near-tie.
+    """
+    pos = np.asarray(x)[:, :dim]
+    excess = np.maximum(np.maximum(lo - pos, pos - hi), 0.0)
+    e = float(np.linalg.norm(excess, axis=1).max()) if len(pos) else 0.0
+    return 0.5 * (e / wall_m) ** 2
 
 
 def candidate_grid(lo, hi, spacing_m: float) -> np.ndarray:
@@ -261,9 +276,13 @@ def initialise(problem: Problem, horizon_s: float | None = None) -> InitResult:
     for i in chosen:
         sol = levenberg_marquardt(head, x_all[i], max_iterations=cfg.max_iterations)
         refined.append({"start_m": x_all[i, 0, :problem.dim].tolist(), "score": float(score[i]),
-                        "cost": sol.cost, "iterations": sol.iterations})
+                        "cost": sol.cost, "iterations": sol.iterations,
+                        "region_penalty": region_penalty(sol.x, lo, hi, problem.dim,
+                                                         cfg.region_wall_m)})
         sols.append(sol)
-    sols.sort(key=lambda s: s.cost)
+    for sol in sols:
+        sol.rank = sol.cost + region_penalty(sol.x, lo, hi, problem.dim, cfg.region_wall_m)
+    sols.sort(key=lambda s: s.rank)
     best = sols[0]
     minima = []
     for sol in sols:

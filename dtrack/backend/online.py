@@ -38,7 +38,8 @@ import numpy as np
 from dtrack.backend.batch import levenberg_marquardt, solve_batch
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.graph import Problem, build_problem
-from dtrack.backend.initialiser import InitResult, extend_by_dead_reckoning, initialise
+from dtrack.backend.initialiser import (MINIMUM_SEPARATION_M, InitResult, extend_by_dead_reckoning,
+                                       initialise, region_penalty)
 from dtrack.backend.models import StateGrid, infer_step_s, layout_windows
 from dtrack.errors import UnobservableError
 from dtrack.io.site import Site
@@ -49,6 +50,10 @@ from factors import P, V
 #: the smoother on its first state; weak next to what a start-up of Dopplers
 #: gives (decimetres), so it does not shape the estimates.
 SEED_PRIOR_STD = (10.0, 10.0)
+
+#: A start-up hypothesis replaces the active one only when its cost is lower
+#: by more than this (a likelihood ratio of e), so near-ties do not flip-flop.
+SWITCH_MARGIN = 1.0
 
 
 @dataclass
@@ -201,9 +206,12 @@ class OnlineTracker:
         self._rows.extend(buf)
         self.startup_s = float(buf[-1].t_s - buf[0].t_s)
         self._buffer = []
-        best = self.init.cost
-        self._hyps = [{"x": xm, "cost": c} for xm, c in (self.init.minima or [(x, best)])
-                      if c <= best + self.config.hypothesis_delta]
+        lo, hi = self.init.region_lo_m, self.init.region_hi_m
+        hyps = [{"x": xm, "cost": c,
+                 "rank": c + region_penalty(xm, lo, hi, self.dim, self.config.region_wall_m)}
+                for xm, c in (self.init.minima or [(x, self.init.cost)])]
+        floor = min(h["rank"] for h in hyps)
+        self._hyps = [h for h in hyps if h["rank"] <= floor + self.config.hypothesis_delta]
         self._active = 0
         self._t_started = float(buf[-1].t_s)
         self._last_check = self._t_started
@@ -329,19 +337,39 @@ class OnlineTracker:
             x0 = self._x[:n].copy() if i == self._active else extend_by_dead_reckoning(full, h["x"])
             sol = levenberg_marquardt(full, x0, max_iterations=cfg.max_iterations)
             h["x"], h["cost"] = sol.x, sol.cost
-        best = min(range(len(self._hyps)), key=lambda i: self._hyps[i]["cost"])
-        floor = self._hyps[best]["cost"]
-        switched = best != self._active
-        if switched:
+        d = self.dim
+        # Hypotheses that converged onto the same trajectory are one: keep the
+        # active one of such a group, else the cheapest.
+        order = sorted(range(len(self._hyps)),
+                       key=lambda i: (i != self._active, self._hyps[i]["cost"]))
+        kept = []
+        for i in order:
+            xi = self._hyps[i]["x"][:, :d]
+            if all(np.abs(xi - self._hyps[j]["x"][:, :d]).max() > MINIMUM_SEPARATION_M for j in kept):
+                kept.append(i)
+        lo, hi = self.init.region_lo_m, self.init.region_hi_m
+        for h in self._hyps:
+            h["rank"] = h["cost"] + region_penalty(h["x"], lo, hi, d, cfg.region_wall_m)
+        best = min(kept, key=lambda i: self._hyps[i]["rank"])
+        floor = self._hyps[best]["rank"]
+        # hysteresis: switch only for a clear improvement, so near-ties do not flip-flop
+        if best != self._active and floor < self._hyps[self._active]["rank"] - SWITCH_MARGIN:
             x = self._hyps[best]["x"]
             self._x[:n] = x
             self._seed_smoother(full, x, first_state=0)
             self._record_window()
             self.rebuilds.append({"t_s": float(t_s), "error": "start-up hypothesis switch",
                                   "window_start_s": float(self.grid.t0_s), "cost": floor})
-        keep = [i for i, h in enumerate(self._hyps) if h["cost"] <= floor + cfg.hypothesis_delta]
+            active = best
+        else:
+            active = self._active
+        keep = [i for i in kept if self._hyps[i]["rank"] <= floor + cfg.hypothesis_delta or i == active]
         self._hyps = [self._hyps[i] for i in keep]
-        self._active = keep.index(best)
+        self._active = keep.index(active)
+        if len(self._hyps) == 2 and self._hyps[1 - self._active]["rank"] > \
+                self._hyps[self._active]["rank"] + cfg.hypothesis_delta:
+            self._hyps = [self._hyps[self._active]]
+            self._active = 0
 
     def _motion(self, k):
         return self._motion_problem().motion_factor(k)
