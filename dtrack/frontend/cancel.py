@@ -29,9 +29,11 @@ over blocks ``b`` of ``L`` samples (0.5 ms) with block-centre times ``t_b``:
     z_b = \sum_{n \in b} e(n) r^*(n)
         \approx x_{0,b} - \sum_i w_i e^{j 2\pi f_i t_b} q_{k_i, b}
 
-The approximations are edge terms of ``K`` samples per window (relative size
-``K/N``, 1e-5) and, for Doppler-shifted columns, the phase held constant over
-a block (``2 pi f_i L/fs``: 0.2 degrees for 1 Hz).  So the canceller for a
+The first sum shifts the summation range of each entry by ``k_i`` samples;
+:func:`edge_correction` adds back exactly what that shift moved across the
+window's two ends, from the ``K - 1`` reference samples before each end, so
+plain ECA on blocks *equals* full-window ECA.  For Doppler-shifted columns the
+phase is held constant over a block (``2 pi f_i L/fs``: 0.2 degrees for 1 Hz).  So the canceller for a
 0.5 s window is solved from 1000 x K numbers instead of 1.25 M samples, and
 each hop only computes the products of its own new samples.
 """
@@ -196,7 +198,50 @@ def _lag(q, m):
     return q[:, m] if m >= 0 else np.conj(q[:, -m])
 
 
-def normal_equations_from_blocks(q, x, t_b, taps, freqs_hz):
+def edge_correction(history, taps, freqs_hz=None, t_s=0.0):
+    r"""What the block form of ``C^H C`` misses at one window end.
+
+    .. math::
+
+        D_{ij} = \sum_{n = n_b}^{n_b + k_i - 1} r^*(n - k_i)\, r(n - k_j)\,
+                 e^{j 2\pi (f_j - f_i) t}, \qquad k_j \ge k_i
+
+    (Hermitian fill for the rest), so that over a window ``[n_0, n_1)``
+    ``C^H C = A_blocks + D(n_0) - D(n_1)``.
+
+    Parameters
+    ----------
+    history : ndarray, shape (K - 1,)
+        The reference samples just before the end ``n_b``.
+    taps, freqs_hz : ndarray, shape (m,)
+    t_s : float
+        Time of that end (same origin as the block times), s.
+
+    Returns
+    -------
+    ndarray, shape (m, m)
+    """
+    taps = np.asarray(taps)
+    m = len(taps)
+    K1 = len(history)
+    if K1 == 0:
+        return np.zeros((m, m), np.complex128)
+    h = np.concatenate([np.asarray(history, np.complex128), np.zeros(K1 + 1, np.complex128)])
+    u = np.arange(K1)
+    idx = (K1 - taps)[:, None] + u[None, :]                  # h index of r(n_b + u - k)
+    G = np.where(u[None, :] < taps[:, None], h[idx], 0.0)   # conj side: u < k_i only
+    D = np.conj(G) @ h[idx].T
+    upper = taps[None, :] >= taps[:, None]
+    D = np.where(upper, D, np.conj(D.T))
+    # for equal taps both triangles were computed; make it exactly Hermitian
+    D = np.triu(D) + np.triu(D, 1).conj().T
+    if freqs_hz is not None and np.any(freqs_hz):
+        f = np.asarray(freqs_hz, dtype=float)
+        D = D * np.exp(2j * np.pi * (f[None, :] - f[:, None]) * t_s)
+    return D
+
+
+def normal_equations_from_blocks(q, x, t_b, taps, freqs_hz, edges=None):
     """``C^H C`` and ``C^H s`` of a window from its block products.
 
     Parameters
@@ -207,12 +252,24 @@ def normal_equations_from_blocks(q, x, t_b, taps, freqs_hz):
         Block-centre times, s (any common origin).
     taps, freqs_hz : ndarray, shape (m,)
         From :func:`column_set`.
+    edges : (history_start, t_start, history_end, t_end), optional
+        The ``K - 1`` reference samples before the window's first and
+        one-past-last sample, and those instants: adds :func:`edge_correction`
+        (exact ECA).
 
     Returns
     -------
     A : ndarray, shape (m, m), Hermitian
     p : ndarray, shape (m,)
     """
+    A, p = _normal_equations_blocks(q, x, t_b, taps, freqs_hz)
+    if edges is not None:
+        h0, t0, h1, t1 = edges
+        A = A + edge_correction(h0, taps, freqs_hz, t0) - edge_correction(h1, taps, freqs_hz, t1)
+    return A, p
+
+
+def _normal_equations_blocks(q, x, t_b, taps, freqs_hz):
     taps = np.asarray(taps)
     freqs = np.asarray(freqs_hz, dtype=float)
     m = len(taps)

@@ -42,7 +42,12 @@ class FrontendConfig:
     doppler_max_hz : float
         Targets are searched in [-doppler_max_hz, +doppler_max_hz].
     zero_doppler_exclusion_hz : float
-        Detections with |f| below this are ignored (cancellation residue).
+        Detections with |f| below this are ignored (after the near-zero
+        refinement): the canceller removes the zero-Doppler part of every echo,
+        and below about 1/T nothing of a slow echo is left to measure.
+    near_zero_refine_hz : float
+        Peaks below this |Doppler| are refined by a joint fit with a
+        zero-Doppler component (cancellation biases them); 0 disables.
     cfar_gamma : float
         CA-CFAR scale: detect where power > gamma * mean of training cells.
     cfar_half_length_hz : float
@@ -98,7 +103,8 @@ class FrontendConfig:
     taper: str = "hann"
     zero_pad: int = 4
     doppler_max_hz: float = 150.0
-    zero_doppler_exclusion_hz: float = 3.0
+    zero_doppler_exclusion_hz: float = 2.0
+    near_zero_refine_hz: float = 8.0
     cfar_gamma: float = 12.0
     cfar_half_length_hz: float = 16.0
     cfar_guard_hz: float = 4.0
@@ -126,7 +132,7 @@ class FrontendConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(where, name, f"must be positive, got {getattr(self, name)}")
-        for name in ("cfar_guard_hz", "zero_doppler_exclusion_hz", "line_spacing_hz", "gate_min_hz",
+        for name in ("cfar_guard_hz", "zero_doppler_exclusion_hz", "near_zero_refine_hz", "line_spacing_hz", "gate_min_hz",
                      "coast_max_s", "fill_max_gap_s", "doppler_column_spacing_hz"):
             if getattr(self, name) < 0:
                 raise ConfigError(where, name, f"must not be negative, got {getattr(self, name)}")
@@ -143,6 +149,9 @@ class FrontendConfig:
         ratio = self.window_s / self.block_s
         if abs(ratio - round(ratio)) > 1e-6:
             raise ConfigError(where, "window_s", f"must be a multiple of block_s ({self.block_s} s)")
+        ratio = self.window_s / self.hop_s
+        if abs(ratio - round(ratio)) > 1e-6:
+            raise ConfigError(where, "window_s", f"must be a multiple of hop_s ({self.hop_s} s)")
         if self.window_s < self.hop_s:
             raise ConfigError(where, "window_s", "must be at least hop_s")
         if self.delay_search_samples >= self.eca_taps:

@@ -98,6 +98,76 @@ def refine_peak(power, index, step):
     return delta * step, peak
 
 
+class TaperResponse:
+    """Spectrum ``H(nu) = sum_b w_b exp(-j 2 pi nu b dt)`` of the taper, tabulated.
+
+    Parameters
+    ----------
+    taper : ndarray, shape (nb,)
+    block_s : float
+    span_hz : float
+        Table covers +-span_hz (step 1/(400 T)), linear interpolation.
+    """
+
+    def __init__(self, taper, block_s, span_hz=40.0):
+        n = len(taper)
+        T = n * block_s
+        self.step = 1.0 / (400 * T)
+        self.nu = np.arange(-span_hz, span_hz + self.step / 2, self.step)
+        b = np.arange(n) * block_s
+        self.h = np.exp(-2j * np.pi * np.outer(self.nu, b)) @ taper
+        self.span = span_hz
+
+    def __call__(self, nu):
+        nu = np.asarray(nu, dtype=float)
+        return np.interp(nu, self.nu, self.h.real) + 1j * np.interp(nu, self.nu, self.h.imag)
+
+
+def refine_near_zero(spectrum, doppler_hz, f0_hz, response, window_s, min_abs_hz=None):
+    r"""Doppler of a slow echo, fitted jointly with a zero-Doppler component.
+
+    The canceller removes the zero-Doppler part of every echo over the window,
+    and some static residue remains: near zero Doppler the CAF is
+
+    .. math::
+
+        S(\nu) = a\, H(\nu - f) + b\, H(\nu)
+
+    (``H`` the taper's spectrum).  For each ``f`` the amplitudes ``a, b`` are
+    linear least squares; ``f`` maximises the explained energy over the bins
+    within ``3/T`` of the peak.  A parabola on the power alone is biased
+    away from zero there by up to a few Hz.
+
+    Returns
+    -------
+    float
+        Refined Doppler, Hz (NaN when the fit fails).
+    """
+    from scipy.optimize import minimize_scalar
+
+    df = doppler_hz[1] - doppler_hz[0]
+    lo = min_abs_hz if min_abs_hz is not None else 0.5 / window_s
+    half = 3.0 / window_s
+    sel = np.flatnonzero(np.abs(doppler_hz - f0_hz) <= half)
+    nu, S = doppler_hz[sel], spectrum[sel]
+    H0 = response(nu)
+
+    def cost(f):
+        G = np.stack([response(nu - f), H0], axis=1)
+        coef, *_ = np.linalg.lstsq(G, S, rcond=None)
+        return float(np.sum(np.abs(S - G @ coef) ** 2))
+
+    sign = 1.0 if f0_hz >= 0 else -1.0
+    a, b = sorted((f0_hz - 4 * df - 1.0, f0_hz + 4 * df))
+    if sign > 0:
+        a, b = max(a, lo), max(b, lo + df)
+    else:
+        a, b = sorted((f0_hz - 4 * df, f0_hz + 4 * df + 1.0))
+        a, b = min(a, -lo - df), min(b, -lo)
+    res = minimize_scalar(cost, bounds=(a, b), method="bounded", options={"xatol": 1e-3})
+    return float(res.x) if res.success else float("nan")
+
+
 def local_peaks(power, mask):
     """Indices of detected cells that are local maxima (circular)."""
     p = np.asarray(power)
@@ -105,7 +175,7 @@ def local_peaks(power, mask):
     return np.flatnonzero(mask & (p >= left) & (p > right))
 
 
-def find_candidates(doppler_hz, power, config):
+def find_candidates(doppler_hz, power, config, spectrum=None, response=None):
     """Target candidates of one CAF: CFAR, peaks, exclusions, line rejection.
 
     Parameters
@@ -115,6 +185,10 @@ def find_candidates(doppler_hz, power, config):
     power : ndarray, shape (n,)
         CAF power (linear).
     config : FrontendConfig
+    spectrum : ndarray of complex, shape (n,), optional
+        The complex CAF (``power = |spectrum|^2``) and ``response``, a
+        :class:`TaperResponse`: peaks within ``near_zero_refine_hz`` of zero
+        are refined by :func:`refine_near_zero`.
 
     Returns
     -------
@@ -140,6 +214,12 @@ def find_candidates(doppler_hz, power, config):
         return np.zeros(0), np.zeros(0), noise
     offset, peak_power = refine_peak(power, peaks, df)
     f = doppler_hz[peaks] + offset
+    if spectrum is not None and response is not None and c.near_zero_refine_hz > 0:
+        T = c.window_s
+        for j in np.flatnonzero((np.abs(f) < c.near_zero_refine_hz) & (np.abs(f) <= c.doppler_max_hz)):
+            fj = refine_near_zero(spectrum, doppler_hz, f[j], response, T)
+            if np.isfinite(fj):
+                f[j] = fj
     keep = (np.abs(f) >= c.zero_doppler_exclusion_hz) & (np.abs(f) <= c.doppler_max_hz)
     if c.line_spacing_hz > 0 and c.line_orders > 0:
         orders = np.concatenate([-np.arange(1, c.line_orders + 1), np.arange(1, c.line_orders + 1)])

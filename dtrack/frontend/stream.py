@@ -22,6 +22,7 @@ multithreaded BLAS on two cores are several times slower.
 from __future__ import annotations
 
 import math
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -33,7 +34,7 @@ from dtrack.frontend.caf import block_caf, fft_length, taper_window
 from dtrack.frontend.cancel import (block_lag_products, cancelled_block_products, column_set,
                                     normal_equations_from_blocks, solve_weights)
 from dtrack.frontend.config import FrontendConfig
-from dtrack.frontend.detect import find_candidates
+from dtrack.frontend.detect import TaperResponse, find_candidates
 from dtrack.frontend.kalman import DopplerTracker, measurement_sigma_hz, rts_smooth
 from dtrack.io.capture import Capture, read_capture
 from dtrack.io.tables import DopplerMeasurements
@@ -85,6 +86,7 @@ class ReceiverFrontend:
         self.taper = taper_window(c.taper, self.W)
         self.doppler = np.fft.fftshift(np.fft.fftfreq(self.nfft, d=c.block_s))
         self.span = np.abs(self.doppler) <= c.doppler_max_hz
+        self.response = TaperResponse(self.taper, c.block_s, max(4 * c.near_zero_refine_hz, 20.0))
         # First instant whose window starts inside the recording, and the last.
         self.k_first = int(math.ceil(recording.start_s / c.hop_s - 1e-9))
         self.s0 = int(round((self.k_first * c.hop_s - recording.start_s) * fs))
@@ -96,6 +98,9 @@ class ReceiverFrontend:
         self.history = np.zeros(max(self.K - 1, 0), np.complex64)
         if self.s0 > 0:
             self.history = self.rec.read(self.s0 - (self.K - 1), self.K - 1)[0] if self.K > 1 else self.history
+        # Reference samples before each hop boundary of the window: the exact
+        # edge terms of the full-window normal equations (cancel.edge_correction).
+        self.bounds = deque([self.history.copy()], maxlen=self.W // self.H + 1)
         self.tracker = DopplerTracker(c)
 
     def has_instant(self, k: int) -> bool:
@@ -108,26 +113,30 @@ class ReceiverFrontend:
         if self.K > 1:
             self.history = ref[-(self.K - 1):].copy()
         self.next_sample += n
+        self.bounds.append(self.history.copy())
         self.q = np.concatenate([self.q, q])[-self.W:]
         self.x = np.concatenate([self.x, x])[-self.W:]
 
     def caf(self):
         """CAF power (nfft,) of the current window after full-window cancellation."""
-        A, p = normal_equations_from_blocks(self.q, self.x, self.t_b, self.taps, self.freqs)
+        half = self.c.window_s / 2
+        edges = (self.bounds[0], -half, self.bounds[-1], half)
+        A, p = normal_equations_from_blocks(self.q, self.x, self.t_b, self.taps, self.freqs, edges)
         w = solve_weights(A, p)
         z = cancelled_block_products(self.q, self.x, self.t_b, self.taps, self.freqs, w)
-        _, power = block_caf(z, self.c.block_s, self.nfft, self.taper)
+        spec = np.fft.fftshift(np.fft.fft(z * self.taper, n=self.nfft))
+        power = np.abs(spec) ** 2
         for d in range(1, self.c.delay_search_samples + 1):
             zd = cancelled_block_products(self.q, self.x, self.t_b, self.taps, self.freqs, w, delay=d)
             power = np.maximum(power, block_caf(zd, self.c.block_s, self.nfft, self.taper)[1])
-        return power
+        return power, spec
 
     def process(self, k: int) -> InstantResult:
         """Advance to instant ``k`` (the next one this receiver has) and measure."""
-        need = self.W if self.q.shape[0] == 0 else self.H
-        self._advance(need)
-        power = self.caf()
-        cand_f, cand_snr, noise = find_candidates(self.doppler, power, self.c)
+        for _ in range(self.W // self.H if self.q.shape[0] == 0 else 1):
+            self._advance(self.H)
+        power, spec = self.caf()
+        cand_f, cand_snr, noise = find_candidates(self.doppler, power, self.c, spec, self.response)
         t = (k * self.c.hop_s) + self.c.window_s / 2
         step = self.tracker.step(t, cand_f, cand_snr)
         floor = np.median(noise)

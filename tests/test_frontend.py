@@ -1,0 +1,225 @@
+"""Front end: cancellation, CAF, CFAR, Kalman, streaming == batch, end to end."""
+
+import argparse
+
+import numpy as np
+import pytest
+
+from dtrack.config import add_dataclass_flags, resolve, section_to_dataclass
+from dtrack.errors import ConfigError
+from dtrack.frontend import FrontendConfig, process_capture, stream_capture
+from dtrack.frontend.caf import block_caf, fft_length, zero_delay_caf
+from dtrack.frontend.cancel import (block_lag_products, cancel_clutter, cancelled_block_products, column_set,
+                                    delayed_columns, normal_equations_from_blocks, solve_weights)
+from dtrack.frontend.detect import ca_cfar, cfar_false_alarm_probability, find_candidates, refine_peak
+from dtrack.frontend.kalman import DopplerTracker, kalman_filter, rts_smooth
+from dtrack.frontend.stream import ReceiverFrontend
+from dtrack.io.capture import read_capture
+from dtrack.sim import Scenario
+from dtrack.sim.doppler import mean_dopplers_hz
+from dtrack.sim.iq import IqSimConfig, write_iq_capture
+
+
+def _cn(rng, n):
+    return ((rng.standard_normal(n) + 1j * rng.standard_normal(n)) / np.sqrt(2)).astype(np.complex64)
+
+
+def _scene(rng, n, fs, f_echo=12.3, hist=16):
+    """Reference with history, surveillance with leak, clutter, an echo and noise."""
+    r_all = _cn(rng, n + hist) * 30
+    r, history = r_all[hist:], r_all[:hist]
+    t = np.arange(n) / fs
+    s = 10 * r + 3 * r_all[hist - 2: hist - 2 + n] - 2j * r_all[hist - 5: hist - 5 + n]
+    s = s + 0.05 * r * np.exp(2j * np.pi * f_echo * t) + _cn(rng, n)
+    return r, s.astype(np.complex64), history
+
+
+def test_cancel_clutter_is_exact_least_squares():
+    rng = np.random.default_rng(1)
+    r, s, hist = _scene(rng, 3000, 1e4)
+    taps, freqs = column_set(6, 1, 2.0, 2)
+    e, w = cancel_clutter(r, s, history=hist, taps=taps, freqs_hz=freqs, fs_hz=1e4)
+    C = delayed_columns(r.astype(complex), taps, freqs, 1e4, hist.astype(complex))
+    w_ref = np.linalg.lstsq(C, s.astype(complex), rcond=None)[0]
+    np.testing.assert_allclose(w, w_ref, rtol=1e-6, atol=1e-9)
+    # the residual is orthogonal to every column (normal equations)
+    assert np.abs(C.conj().T @ e).max() < 1e-6 * np.abs(C.conj().T @ s).max()
+
+
+@pytest.mark.parametrize("doppler_columns", [0, 2])
+def test_block_form_matches_full_window_eca(doppler_columns):
+    rng = np.random.default_rng(2)
+    fs, L, W, K = 20e3, 10, 1000, 8
+    r, s, hist = _scene(rng, L * W, fs)
+    taps, freqs = column_set(K, doppler_columns, 1.0, 2)
+    t_b = (np.arange(W) * L + (L - 1) / 2) / fs - L * W / fs / 2
+    t0 = -L * W / fs / 2
+    e, w_exact = cancel_clutter(r, s, history=hist, taps=taps, freqs_hz=freqs, fs_hz=fs)
+    z_exact = (e * np.conj(r)).reshape(W, L).sum(1)
+    q, x = block_lag_products(r, s, K, L, hist)
+    edges = (hist[-(K - 1):], t0, r[-(K - 1):], -t0)
+    A, p = normal_equations_from_blocks(q, x, t_b, taps, freqs, edges)
+    w = solve_weights(A, p)
+    z = cancelled_block_products(q, x, t_b, taps, freqs, w)
+    # The canceller removed the direct path and clutter (50 dB over noise) ...
+    assert np.linalg.norm(z_exact) < 1e-2 * np.linalg.norm((s * np.conj(r)).reshape(W, L).sum(1))
+    # ... and the block form equals full-window ECA: exactly for plain taps
+    # (edge terms included), to the block-phase approximation with Doppler columns.
+    tol = 1e-4 if not doppler_columns else 2e-2
+    assert np.linalg.norm(z - z_exact) < tol * np.linalg.norm(z_exact)
+    if not doppler_columns:  # (with Doppler columns the weights are ill-conditioned, the residual is not)
+        np.testing.assert_allclose(w, w_exact, rtol=0, atol=1e-6 * np.abs(w_exact).max())
+
+
+def test_caf_peak_at_injected_doppler():
+    rng = np.random.default_rng(3)
+    fs, L = 40e3, 20
+    n = int(0.5 * fs)
+    r = _cn(rng, n)
+    f0 = 37.3
+    t = np.arange(n) / fs
+    s = 0.2 * r * np.exp(2j * np.pi * f0 * t) + _cn(rng, n)      # 29 dB after integration
+    z = (s * np.conj(r)).reshape(-1, L).sum(1)
+    cfg = FrontendConfig()
+    nb = n // L
+    dop, power = block_caf(z, L / fs, fft_length(nb, 4), "hann")
+    f, snr, _ = find_candidates(dop, power, cfg)
+    assert f[0] == pytest.approx(f0, abs=0.1)    # CRLB x Hann: 0.04 Hz
+    assert snr[0] > 20
+    full_f, full_p = zero_delay_caf(s, r, fs, nfft=1 << 18)
+    sel = np.abs(full_f) < 150
+    assert full_f[sel][np.argmax(full_p[sel])] == pytest.approx(f0, abs=0.2)
+
+
+def test_refine_peak_sub_bin():
+    n, nfft = 1000, 4096
+    for f0 in (10.0, 10.13, 10.37, -20.41):
+        z = np.exp(2j * np.pi * f0 * np.arange(n) * 5e-4)
+        dop, p = block_caf(z, 5e-4, nfft, "hann")
+        i = int(np.argmax(p))
+        off, _ = refine_peak(p, i, dop[1] - dop[0])
+        assert dop[i] + off == pytest.approx(f0, abs=0.01)
+
+
+def test_cfar_false_alarm_rate_matches_theory():
+    rng = np.random.default_rng(4)
+    C, G, pfa = 16, 2, 1e-3
+    gamma = 2 * C * (pfa ** (-1 / (2 * C)) - 1)
+    assert cfar_false_alarm_probability(gamma, C) == pytest.approx(pfa)
+    noise = rng.exponential(1.0, size=400_000)
+    detected, est = ca_cfar(noise, gamma, C, G)
+    assert detected.mean() == pytest.approx(pfa, rel=0.2)
+    assert est.mean() == pytest.approx(1.0, rel=0.01)
+    # a target 20 dB up is found
+    noise[1000] = 100.0
+    assert ca_cfar(noise, gamma, C, G)[0][1000]
+
+
+def test_rts_smoother_reduces_noise_and_filter_is_causal():
+    rng = np.random.default_rng(5)
+    t = np.arange(200) * 0.05
+    truth = 12.0 - 1.5 * t + 0.05 * t**2
+    sigma = np.full(len(t), 0.3)
+    z = truth + sigma * rng.standard_normal(len(t))
+    z[50:55] = np.nan
+    x0, P0 = np.array([z[0], 0.0]), np.diag([1.0, 100.0])
+    xs, _ = rts_smooth(t, z, sigma, 5.0, x0, P0)
+    ok = np.isfinite(z)
+    raw = np.sqrt(np.mean((z[ok] - truth[ok]) ** 2))
+    smooth = np.sqrt(np.mean((xs[10:, 0] - truth[10:]) ** 2))
+    assert smooth < 0.5 * raw
+    assert np.abs(xs[50:55, 0] - truth[50:55]).max() < 0.5     # gap filled
+    _, _, xf, _ = kalman_filter(t, z, sigma, 5.0, x0, P0)
+    z2 = z.copy()
+    z2[120:] += 50.0
+    _, _, xf2, _ = kalman_filter(t, z2, sigma, 5.0, x0, P0)
+    np.testing.assert_array_equal(xf[:120], xf2[:120])
+
+
+def test_tracker_is_not_captured_by_a_stronger_crossing_mover():
+    cfg = FrontendConfig()
+    trk = DopplerTracker(cfg)
+    rng = np.random.default_rng(6)
+    assoc = []
+    for k in range(300):
+        t = 0.25 + 0.05 * k
+        drone = 15.0 - 1.0 * t + 0.05 * rng.standard_normal()
+        car = 60.0 - 30.0 * (t - 3.0)          # enters at 3 s, crosses the drone near 4.6 s
+        cands, snrs = [drone], [18.0]
+        if 3.0 < t < 9.0:
+            cands.insert(0, car)
+            snrs.insert(0, 30.0)
+        if 4.5 < t < 4.8:                      # the drone fades while they cross
+            cands, snrs = cands[:1], snrs[:1]
+        st = trk.step(t, np.array(cands), np.array(snrs))
+        if np.isfinite(st.f_hz):
+            assoc.append((t, st.f_hz, 15.0 - 1.0 * t))
+    a = np.array(assoc)
+    assert len(a) > 250
+    assert np.abs(a[:, 1] - a[:, 2]).max() < 1.0
+
+
+@pytest.fixture(scope="module")
+def small_capture(tmp_path_factory):
+    out = tmp_path_factory.mktemp("fe") / "cap"
+    fs = 250e3
+    cfg = IqSimConfig(sample_rate_hz=fs, duration_s=8.0, mover="none", echo_snr_db=-30 + 10 * np.log10(2.5e6 / fs))
+    write_iq_capture(out, Scenario("V", "paper", seed=7), cfg)
+    return out
+
+
+def test_streaming_caf_equals_straightforward_full_window(small_capture):
+    cap = read_capture(small_capture)
+    rec = cap.recordings[1]
+    cfg = FrontendConfig()
+    fe = ReceiverFrontend(rec, cfg)
+    for k in range(fe.k_first, fe.k_first + 12):
+        fe.process(k)
+    power, _ = fe.caf()
+    fs = rec.sample_rate_hz
+    k = fe.k_first + 11
+    n0 = fe.s0 + (k - fe.k_first) * fe.H * fe.L
+    n = fe.W * fe.L
+    ref, surv = rec.read(n0, n)
+    hist = rec.read(n0 - 16, 16)[0]
+    e, _ = cancel_clutter(ref, surv, cfg.eca_taps, history=hist)
+    z = (e * np.conj(ref)).reshape(fe.W, fe.L).sum(1)
+    _, power_ref = block_caf(z, cfg.block_s, fe.nfft, cfg.taper)
+    assert np.abs(power - power_ref).max() < 1e-3 * power_ref.max()
+    del fs
+
+
+def test_end_to_end_doppler_rmse_and_stream_equals_batch(small_capture):
+    cfg = FrontendConfig()
+    res = process_capture(small_capture, cfg)
+    site, flight, _ = Scenario("V", "paper", seed=7).build()
+    n_inst = len(res.instants_s)
+    for i, rid in enumerate(site.receiver_ids):
+        t, f = res.measurements.for_receiver(rid)
+        truth = mean_dopplers_hz(site, flight, t, cfg.window_s)[i]
+        rmse = np.sqrt(np.mean((f - truth) ** 2))
+        assert rmse < 0.3, rid
+        assert len(t) > 0.8 * n_inst, rid
+    # Online output: the causal filter, the same numbers in the same order.
+    rows = [(t, r, f) for t, ids, dop, snr in stream_capture(small_capture, cfg) for r, f in zip(ids, dop)]
+    ft = res.filtered
+    assert len(rows) == len(ft)
+    got = sorted(rows)
+    want = sorted(zip(ft.t_s, ft.receiver, ft.doppler_hz))
+    for (t1, r1, f1), (t2, r2, f2) in zip(got, want):
+        assert r1 == r2 and t1 == pytest.approx(t2) and f1 == pytest.approx(f2, abs=1e-9)
+
+
+def test_config_toml_and_flags_map_one_to_one():
+    cfg = section_to_dataclass(FrontendConfig, {"window_s": 0.4, "eca_taps": 12, "taper": "rect"}, "x.toml",
+                               "frontend")
+    assert cfg.window_s == 0.4 and cfg.eca_taps == 12 and cfg.taper == "rect"
+    with pytest.raises(ConfigError, match="frontend.bogus"):
+        section_to_dataclass(FrontendConfig, {"bogus": 1}, "x.toml", "frontend")
+    with pytest.raises(ConfigError, match="hop_s"):
+        FrontendConfig(hop_s=0.0503)
+    p = argparse.ArgumentParser()
+    add_dataclass_flags(p, FrontendConfig)
+    args = p.parse_args(["--cfar-gamma", "20", "--no-workers"] if False else ["--cfar-gamma", "20"])
+    assert resolve(FrontendConfig, args, {"frontend": {"cfar_gamma": 5.0, "hop_s": 0.1}}, "frontend") == \
+        FrontendConfig(cfar_gamma=20.0, hop_s=0.1)
