@@ -30,7 +30,8 @@ from dtrack.backend.batch import solve_batch
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.geodesy import enu_to_geodetic
 from dtrack.backend.graph import build_problem, check_observable
-from dtrack.backend.initialiser import chi_square_test, extend_by_dead_reckoning, initialise
+from dtrack.backend.initialiser import (chi_square_test, extend_by_dead_reckoning, initialise,
+                                       region_penalty)
 from dtrack.backend.online import batches_from_measurements, track_online
 from dtrack.io.atomic import write_text_atomic
 from dtrack.io.site import read_site
@@ -47,17 +48,19 @@ def run_batch(site, measurements: DopplerMeasurements, config: BackendConfig) ->
     t0 = time.perf_counter()
     problem = build_problem(site, measurements, config)
     init = initialise(problem)
-    best = None
+    best, best_rank = None, np.inf
     tried = []
-    # the initialiser's best minimum first; the others only if its test fails
+    # every distinct minimum of the initialiser's horizon, continued over the
+    # whole track: a near-tie on the horizon is usually decided by the rest
     for xh, _ in (init.minima or [(init.x, init.cost)]):
         x0 = extend_by_dead_reckoning(problem, xh)
         res = solve_batch(problem, x0, max_iterations=config.max_iterations, covariances=False)
-        tried.append(res.solution.cost)
-        if best is None or res.solution.cost < best.solution.cost:
-            best = res
-        if chi_square_test(problem, best.solution.cost, config.chi2_confidence).passed:
-            break
+        rank = res.solution.cost + region_penalty(res.solution.x, init.region_lo_m,
+                                                  init.region_hi_m, problem.dim,
+                                                  config.region_wall_m)
+        tried.append({"cost": res.solution.cost, "rank": rank})
+        if rank < best_rank:
+            best, best_rank = res, rank
     t1 = time.perf_counter()
     final = solve_batch(problem, best.solution.x, max_iterations=config.max_iterations)
     t2 = time.perf_counter()

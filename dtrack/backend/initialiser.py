@@ -38,6 +38,10 @@ from dtrack.backend.graph import Problem
 #: so a gross outlier cannot dominate a candidate's score.
 SCORE_CLIP = 25.0
 
+#: Stiffness of the ground (z = 0) in 3-D: a candidate below it pays
+#: ``(depth / GROUND_WALL_M)^2 / 2`` in the ranking and in the grid score, m.
+GROUND_WALL_M = 1.0
+
 #: Two refined solutions whose positions differ by less than this everywhere
 #: are the same local minimum, m.
 MINIMUM_SEPARATION_M = 1.0
@@ -70,12 +74,21 @@ def region_penalty(x, lo, hi, dim: int, wall_m: float) -> float:
     pos = np.asarray(x)[:, :dim]
     excess = np.maximum(np.maximum(lo - pos, pos - hi), 0.0)
     e = float(np.linalg.norm(excess, axis=1).max()) if len(pos) else 0.0
-    return 0.5 * (e / wall_m) ** 2
+    penalty = 0.5 * (e / wall_m) ** 2
+    if dim == 3:
+        # below the ground is not a wall but physics: a much stiffer one
+        below = float(np.maximum(-pos[:, 2], 0.0).max()) if len(pos) else 0.0
+        penalty += 0.5 * (below / GROUND_WALL_M) ** 2
+    return penalty
 
 
 def candidate_grid(lo, hi, spacing_m: float) -> np.ndarray:
     """Grid points covering the box (inclusive), shape (c, d)."""
     axes = [np.arange(a, b + 1e-9, spacing_m) for a, b in zip(lo, hi)]
+    if len(axes) == 3:
+        # heights: twice as coarse (the Dopplers pin height down less, and the
+        # refinement moves along it freely)
+        axes[2] = np.arange(lo[2], hi[2] + 1e-9, 2 * spacing_m)
     mesh = np.meshgrid(*axes, indexing="ij")
     return np.stack([m.ravel() for m in mesh], axis=1)
 
@@ -131,6 +144,8 @@ def dead_reckon(problem: Problem, starts_m, n_states: int | None = None):
             v = np.linalg.solve(normal, rhs[..., None])[..., 0]
             res = np.einsum("cri,ci->cr", a, v) - f[have]
             score += np.minimum((res / sigma) ** 2, SCORE_CLIP).sum(1)
+            if d == 3:
+                score += (np.minimum(p[:, 2], 0.0) / GROUND_WALL_M) ** 2
         x[:, k, :d] = p
         x[:, k, d:] = v
         p = p + v * dt
