@@ -146,13 +146,13 @@ def solve_weights(A, p):
         return np.linalg.lstsq(A, p, rcond=None)[0]
 
 
-def block_lag_products(reference, surveillance, n_taps, block_len, history=None):
+def block_lag_products(reference, surveillance, n_taps, block_len, history=None, cross_blocks=True):
     """Per-block lag products ``q`` and cross terms ``x`` (see module doc).
 
     Parameters
     ----------
     reference, surveillance : ndarray of complex64, shape (n,)
-        ``n`` a multiple of ``block_len``.
+        ``n`` a multiple of ``block_len`` (strided views are fine).
     n_taps : int
         Lags 0 .. n_taps-1.
     block_len : int
@@ -160,36 +160,43 @@ def block_lag_products(reference, surveillance, n_taps, block_len, history=None)
     history : ndarray, optional
         The ``n_taps - 1`` reference samples before ``reference`` (zeros
         when omitted).
+    cross_blocks : bool
+        Per-block cross terms for every lag; when False only ``x[:, 0]`` is
+        per block and lags >= 1 hold their total over the input in row 0
+        (the rest zero): all plain ECA needs, and 1/4 less work.
 
     Returns
     -------
     q, x : ndarray of complex128, shape (n // block_len, n_taps)
         ``q[b, d] = sum r(n-d) conj(r(n))``, ``x[b, d] = sum s(n) conj(r(n-d))``.
     """
-    r = np.ascontiguousarray(reference, dtype=np.complex64)
-    s = np.ascontiguousarray(surveillance, dtype=np.complex64)
-    n = len(r)
+    n = len(reference)
     nb = n // block_len
     if nb * block_len != n:
         raise ValueError("length must be a multiple of block_len")
     K = int(n_taps)
-    hist = np.zeros(K - 1, np.complex64) if history is None else np.asarray(history, np.complex64)[-(K - 1):] \
-        if K > 1 else np.zeros(0, np.complex64)
-    ext = np.concatenate([hist, r]) if K > 1 else r
+    ext = np.empty(K - 1 + n, np.complex64)
+    if K > 1:
+        ext[:K - 1] = 0 if history is None else np.asarray(history, np.complex64)[-(K - 1):]
+    ext[K - 1:] = reference
+    r = ext[K - 1:]
     rc = np.conj(r)
-    sc = np.conj(s)
+    sc = np.conj(surveillance)
     ones = np.ones(block_len, np.complex64)
     tmp = np.empty(n, np.complex64)
     q = np.empty((nb, K), np.complex128)
-    x = np.empty((nb, K), np.complex128)
+    x = np.zeros((nb, K), np.complex128)
     # One multiply and one matrix-vector product (the block sums) per lag:
     # the big arrays are touched twice per lag, which bounds the cost.
     for d in range(K):
         rd = ext[K - 1 - d: K - 1 - d + n]
         np.multiply(rd, rc, out=tmp)
         q[:, d] = tmp.reshape(nb, block_len) @ ones
-        np.multiply(rd, sc, out=tmp)
-        x[:, d] = np.conj(tmp.reshape(nb, block_len) @ ones)
+        if d == 0 or cross_blocks:
+            np.multiply(rd, sc, out=tmp)
+            x[:, d] = np.conj(tmp.reshape(nb, block_len) @ ones)
+        else:
+            x[0, d] = np.vdot(rd, surveillance)        # one BLAS pass, no temporary
     return q, x
 
 

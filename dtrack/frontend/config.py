@@ -50,6 +50,9 @@ class FrontendConfig:
         zero-Doppler component (cancellation biases them); 0 disables.
     cfar_gamma : float
         CA-CFAR scale: detect where power > gamma * mean of training cells.
+    cfar_mode : str
+        ``ca`` (cell averaging, the seed's eq. 4) or ``so`` (smallest-of: a
+        strong echo on one side does not mask a weak one).
     cfar_half_length_hz : float
         Training cells on each side of the cell under test (C), Hz.
     cfar_guard_hz : float
@@ -106,6 +109,7 @@ class FrontendConfig:
     zero_doppler_exclusion_hz: float = 2.0
     near_zero_refine_hz: float = 8.0
     cfar_gamma: float = 12.0
+    cfar_mode: str = "so"
     cfar_half_length_hz: float = 16.0
     cfar_guard_hz: float = 4.0
     line_spacing_hz: float = 200.0
@@ -141,6 +145,8 @@ class FrontendConfig:
                           ("confirm_hits", 1), ("workers", 1)):
             if getattr(self, name) < low:
                 raise ConfigError(where, name, f"must be >= {low}, got {getattr(self, name)}")
+        if self.cfar_mode not in ("ca", "so"):
+            raise ConfigError(where, "cfar_mode", f"expected 'ca' or 'so', got {self.cfar_mode!r}")
         if self.taper not in ("hann", "rect"):
             raise ConfigError(where, "taper", f"expected 'hann' or 'rect', got {self.taper!r}")
         ratio = self.hop_s / self.block_s

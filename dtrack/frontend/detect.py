@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def ca_cfar(power, gamma, half_length, guard=0, circular=True):
+def ca_cfar(power, gamma, half_length, guard=0, circular=True, mode="ca"):
     """Cell-averaging CFAR along the last axis.
 
     Parameters
@@ -36,6 +36,10 @@ def ca_cfar(power, gamma, half_length, guard=0, circular=True):
     circular : bool
         Wrap around the ends (periodic spectrum); otherwise the ends use the
         available cells.
+    mode : {"ca", "so"}
+        ``ca``: mean of both sides (eq. 4); ``so``: smallest of the two side
+        means, so a strong echo on one side does not mask a weak one (a car
+        beside the drone); its false-alarm rate is higher for the same gamma.
 
     Returns
     -------
@@ -52,7 +56,7 @@ def ca_cfar(power, gamma, half_length, guard=0, circular=True):
         i = np.arange(n) + C + G
         left = cs[i - G] - cs[i - G - C]
         right = cs[i + G + 1 + C] - cs[i + G + 1]
-        noise = (left + right) / (2 * C)
+        noise = (left + right) / (2 * C) if mode == "ca" else np.minimum(left, right) / C
     else:
         cs = np.concatenate([[0.0], np.cumsum(p)])
         i = np.arange(n)
@@ -112,10 +116,14 @@ class TaperResponse:
     def __init__(self, taper, block_s, span_hz=40.0):
         n = len(taper)
         T = n * block_s
-        self.step = 1.0 / (400 * T)
-        self.nu = np.arange(-span_hz, span_hz + self.step / 2, self.step)
-        b = np.arange(n) * block_s
-        self.h = np.exp(-2j * np.pi * np.outer(self.nu, b)) @ taper
+        pad = 400
+        self.step = 1.0 / (pad * T)
+        # H on the grid m / (pad T) is a zero-padded FFT of the taper.
+        h = np.fft.fft(np.asarray(taper, dtype=float), n=pad * n)
+        m = int(np.ceil(span_hz / self.step))
+        idx = np.arange(-m, m + 1)
+        self.nu = idx * self.step
+        self.h = h[idx % (pad * n)]
         self.span = span_hz
 
     def __call__(self, nu):
@@ -152,10 +160,20 @@ def refine_near_zero(spectrum, doppler_hz, f0_hz, response, window_s, min_abs_hz
     nu, S = doppler_hz[sel], spectrum[sel]
     H0 = response(nu)
 
+    h00 = np.vdot(H0, H0).real
+    h0s = np.vdot(H0, S)
+    ss = np.vdot(S, S).real
+
     def cost(f):
-        G = np.stack([response(nu - f), H0], axis=1)
-        coef, *_ = np.linalg.lstsq(G, S, rcond=None)
-        return float(np.sum(np.abs(S - G @ coef) ** 2))
+        # residual energy of the 2-column least squares, in closed form
+        g = response(nu - f)
+        gg, g0, gs = np.vdot(g, g).real, np.vdot(g, H0), np.vdot(g, S)
+        det = gg * h00 - abs(g0) ** 2
+        if det <= 1e-12 * gg * h00:
+            return ss
+        # explained = [gs, h0s]^H M^-1 [gs, h0s],  M = [[gg, g0], [conj(g0), h00]]
+        explained = (h00 * abs(gs) ** 2 + gg * abs(h0s) ** 2 - 2 * (np.conj(gs) * g0 * h0s).real) / det
+        return float(ss - explained)
 
     sign = 1.0 if f0_hz >= 0 else -1.0
     a, b = sorted((f0_hz - 4 * df - 1.0, f0_hz + 4 * df))
@@ -208,7 +226,7 @@ def find_candidates(doppler_hz, power, config, spectrum=None, response=None):
     # the CFAR sees the median there instead.
     p_cfar = np.array(power, dtype=float)
     p_cfar[np.abs(doppler_hz) < c.zero_doppler_exclusion_hz] = np.median(p_cfar)
-    detected, noise = ca_cfar(p_cfar, c.cfar_gamma, C, G, circular=True)
+    detected, noise = ca_cfar(p_cfar, c.cfar_gamma, C, G, circular=True, mode=c.cfar_mode)
     peaks = local_peaks(p_cfar, detected)
     if peaks.size == 0:
         return np.zeros(0), np.zeros(0), noise
@@ -216,7 +234,8 @@ def find_candidates(doppler_hz, power, config, spectrum=None, response=None):
     f = doppler_hz[peaks] + offset
     if spectrum is not None and response is not None and c.near_zero_refine_hz > 0:
         T = c.window_s
-        for j in np.flatnonzero((np.abs(f) < c.near_zero_refine_hz) & (np.abs(f) <= c.doppler_max_hz)):
+        near = np.flatnonzero(np.abs(f) < c.near_zero_refine_hz)
+        for j in near[np.argsort(peak_power[near])[::-1][:3]]:      # the strongest three
             fj = refine_near_zero(spectrum, doppler_hz, f[j], response, T)
             if np.isfinite(fj):
                 f[j] = fj

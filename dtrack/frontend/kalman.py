@@ -90,6 +90,7 @@ class _Tentative:
     t_s: list = field(default_factory=list)
     f_hz: list = field(default_factory=list)
     snr_db: list = field(default_factory=list)
+    concurrent: int = 0     # instants it was seen while the track was updated
 
     def rate(self):
         """Doppler rate over the last few detections, Hz/s."""
@@ -172,7 +173,8 @@ class DopplerTracker:
                 # A detection that continues another established mover whose
                 # Doppler rate the drone cannot have is not the drone's.
                 for j, tent in claims.items():
-                    if len(tent.t_s) >= c.confirm_hits and abs(tent.rate() - self.x[1]) > c.max_doppler_rate_hz_s / 2:
+                    other = tent.concurrent >= 2 or abs(tent.rate() - self.x[1]) > c.max_doppler_rate_hz_s / 2
+                    if len(tent.t_s) >= c.confirm_hits and other:
                         eligible[j] = False
                 inside = np.flatnonzero(eligible)
                 if inside.size:
@@ -184,7 +186,7 @@ class DopplerTracker:
             if t_s - self.t_update > c.coast_max_s + 1e-9:
                 self.last_lost = (self.t_last, self.x.copy())
                 self.x = None
-        self._update_tentatives(t_s, cand_hz, cand_snr_db, claims, used)
+        self._update_tentatives(t_s, cand_hz, cand_snr_db, claims, used, bool(used.any()))
         if self.x is not None:
             out.filtered_hz = float(self.x[0]) if np.isfinite(out.f_hz) else np.nan
             out.track = self.track_id
@@ -205,11 +207,12 @@ class DopplerTracker:
                 claims[j] = tent
         return claims
 
-    def _update_tentatives(self, t_s, cand_hz, cand_snr_db, claims, used):
+    def _update_tentatives(self, t_s, cand_hz, cand_snr_db, claims, used, track_updated=False):
         survivors = []
         for j, tent in claims.items():
             if used[j]:
                 continue
+            tent.concurrent += int(track_updated)
             tent.t_s.append(float(t_s))
             tent.f_hz.append(float(cand_hz[j]))
             tent.snr_db.append(float(cand_snr_db[j]))

@@ -114,11 +114,6 @@ class Recording:
         """Capture-clock time just after the last sample, s."""
         return self.start_s + self.duration_s
 
-    def _memmap(self):
-        if self.datatype == "cf32_le":
-            return np.memmap(self.data_path, dtype="<c8", mode="r", shape=(self.n_samples, 2))
-        return np.memmap(self.data_path, dtype="<i2", mode="r", shape=(self.n_samples, 2, 2))
-
     def read(self, start: int, count: int):
         """Samples ``[start, start + count)`` of both channels.
 
@@ -128,24 +123,24 @@ class Recording:
         Returns
         -------
         reference, surveillance : ndarray of complex64, shape (count,)
-            Contiguous copies; ``ci16_le`` values are kept in integer units
-            (no scaling: the front end only uses ratios).
+            Views into one converted buffer (stride of two samples);
+            ``ci16_le`` values are kept in integer units (no scaling: the front
+            end only uses ratios).
         """
         start, count = int(start), int(count)
-        ref = np.zeros(count, dtype=np.complex64)
-        surv = np.zeros(count, dtype=np.complex64)
+        buf = np.zeros((count, 2), dtype=np.complex64)
         lo, hi = max(start, 0), min(start + count, self.n_samples)
         if hi > lo:
-            mm = self._memmap()
             a, b = lo - start, hi - start
             if self.datatype == "cf32_le":
-                ref[a:b] = mm[lo:hi, 0]
-                surv[a:b] = mm[lo:hi, 1]
+                mm = np.memmap(self.data_path, dtype="<c8", mode="r", offset=lo * 16, shape=(hi - lo, 2))
+                buf[a:b] = mm
             else:
-                ref[a:b].view(np.float32).reshape(-1, 2)[:] = mm[lo:hi, 0, :]
-                surv[a:b].view(np.float32).reshape(-1, 2)[:] = mm[lo:hi, 1, :]
+                mm = np.memmap(self.data_path, dtype="<i2", mode="r", offset=lo * 8, shape=(hi - lo, 4))
+                # one contiguous int16 -> float32 pass for both channels
+                buf[a:b].view(np.float32)[:] = mm
             del mm
-        return ref, surv
+        return buf[:, 0], buf[:, 1]
 
     def iter_chunks(self, chunk_samples: int):
         """Yield ``(start, reference, surveillance)`` over the whole recording."""

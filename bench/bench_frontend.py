@@ -1,0 +1,191 @@
+#!/usr/bin/env python3
+"""Front-end benchmark on simulated captures at the simulator's defaults.
+
+For each flight and seed: simulate a capture (``IqSimConfig()``: 2.5 MS/s,
+ci16, three receivers, clutter, a passing car), run the front end, and report
+
+- smoothed Doppler RMSE against the truth (the window-mean Doppler,
+  ``dtrack.sim.doppler.mean_dopplers_hz``) and the share of instants with a
+  measurement (targets: <= 0.3 Hz, >= 95 %);
+- whether the second mover captured the track (outputs nearer the car's
+  Doppler than the drone's while the car is there: target none);
+- throughput as a multiple of real time for all receivers together, and the
+  same for a straightforward baseline (full-window canceller and full-length
+  FFT recomputed at every hop) timed in the same run, with their ratio;
+- optionally (``--rss``) the peak RSS of ``scripts/frontend.py`` on a long
+  capture (target < 2 GB for 60 s, 3 receivers, 2.5 MS/s).
+
+Usage: ``python bench/bench_frontend.py --flights V,L,U --seeds 1``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from dtrack.frontend import FrontendConfig, process_capture  # noqa: E402
+from dtrack.frontend.cancel import solve_weights  # noqa: E402
+from dtrack.frontend.caf import taper_window  # noqa: E402
+from dtrack.frontend.detect import find_candidates  # noqa: E402
+from dtrack.io.capture import read_capture  # noqa: E402
+from dtrack.sim import Scenario  # noqa: E402
+from dtrack.sim.doppler import mean_dopplers_hz  # noqa: E402
+from dtrack.sim.iq import IqSimConfig, mover_dopplers_hz, read_sim_info, write_iq_capture  # noqa: E402
+
+
+def baseline_hop(rec, n0, config: FrontendConfig):
+    """The straightforward way, for one receiver and one hop: read the whole
+    window, solve the canceller on it (lag correlations by BLAS dot products,
+    Toeplitz normal equations), subtract, and take one full-length FFT."""
+    fs = rec.sample_rate_hz
+    n = int(round(config.window_s * fs))
+    K = config.eca_taps
+    ref, surv = rec.read(n0 - (K - 1), n + K - 1)
+    r = ref[K - 1:]
+    lag = np.array([np.vdot(r, ref[K - 1 - d: K - 1 - d + n]) for d in range(K)])      # sum conj(r) r(n-d)
+    p = np.array([np.vdot(ref[K - 1 - d: K - 1 - d + n], surv[K - 1:]) for d in range(K)])
+    idx = np.arange(K)
+    dd = idx[None, :] - idx[:, None]
+    A = np.where(dd >= 0, lag[np.abs(dd)], np.conj(lag[np.abs(dd)]))
+    w = solve_weights(A, p).astype(np.complex64)
+    e = surv[K - 1:].copy()
+    for d in range(K):
+        e -= w[d] * ref[K - 1 - d: K - 1 - d + n]
+    nfft = 1 << int(np.ceil(np.log2(n)))
+    spec = np.fft.fft(e * np.conj(r) * taper_window(config.taper, n).astype(np.float32), n=nfft)
+    f = np.fft.fftshift(np.fft.fftfreq(nfft, 1.0 / fs))
+    power = np.fft.fftshift(np.abs(spec) ** 2)
+    band = np.abs(f) <= 1.0 / (2 * config.block_s)
+    return find_candidates(f[band], power[band], config)
+
+
+def time_baseline(capture_dir, config, hops=4):
+    """Seconds of baseline work per second of capture (all receivers)."""
+    from threadpoolctl import threadpool_limits
+    cap = read_capture(capture_dir)
+    total = 0.0
+    with threadpool_limits(limits=1):
+        for rec in cap.recordings:
+            fs = rec.sample_rate_hz
+            n0 = int(round(1.0 * fs))
+            baseline_hop(rec, n0, config)  # warm
+            t = time.perf_counter()
+            for h in range(hops):
+                baseline_hop(rec, n0 + int(round(h * config.hop_s * fs)), config)
+            total += (time.perf_counter() - t) / hops
+    # one hop of each receiver per hop_s of capture, run on `workers` cores at best
+    return total / config.hop_s / min(config.workers, len(cap.recordings))
+
+
+def evaluate(capture_dir, result, config):
+    info, scenario, sim_cfg = read_sim_info(capture_dir)
+    site, flight, _ = scenario.build()
+    m = result.measurements
+    n_inst = len(result.instants_s)
+    per_rx = {}
+    all_err = []
+    captured = 0
+    for i, rid in enumerate(site.receiver_ids):
+        t, f = m.for_receiver(rid)
+        truth = mean_dopplers_hz(site, flight, t, config.window_s)[i]
+        err = f - truth
+        all_err.append(err)
+        mover = mover_dopplers_hz(site, info, sim_cfg, t, config.window_s)[i]
+        near_mover = np.isfinite(mover) & (np.abs(f - mover) < np.abs(err)) & (np.abs(err) > 2.0)
+        captured += int(near_mover.sum())
+        tr, fr = result.raw.for_receiver(rid)
+        raw_err = fr - mean_dopplers_hz(site, flight, tr, config.window_s)[i]
+        per_rx[rid] = {"rmse_hz": float(np.sqrt(np.mean(err**2))) if len(err) else None,
+                       "median_abs_hz": float(np.median(np.abs(err))) if len(err) else None,
+                       "raw_rmse_hz": float(np.sqrt(np.mean(raw_err**2))) if len(raw_err) else None,
+                       "detected_fraction": len(t) / n_inst, "raw_detected_fraction": len(tr) / n_inst,
+                       "captured_by_mover": int(near_mover.sum()),
+                       "median_snr_db": float(np.median(m.snr_db[m.receiver == rid])) if len(t) else None}
+    err = np.concatenate(all_err)
+    return {"rmse_hz": float(np.sqrt(np.mean(err**2))), "p95_abs_hz": float(np.percentile(np.abs(err), 95)),
+            "detected_fraction": len(m) / (n_inst * len(site.receivers)),
+            "captured_by_mover": captured, "receivers": per_rx, "duration_s": info["duration_s"]}
+
+
+def peak_rss_frontend(capture_dir, out_dir):
+    """Peak RSS (bytes) of scripts/frontend.py on a capture, in a child process."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    subprocess.run([sys.executable, str(ROOT / "scripts" / "frontend.py"), str(capture_dir), "--out",
+                    str(out_dir), "--no-progress", "--no-plots"], check=True, stdout=subprocess.DEVNULL)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return max(before, after) * 1024
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--flights", default="V,L,U", help="comma-separated flights (default V,L,U)")
+    p.add_argument("--seeds", default="1", help="comma-separated seeds (default 1)")
+    p.add_argument("--mover", default="car", help="second mover of the simulation (default car)")
+    p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_frontend", help="work folder")
+    p.add_argument("--keep", action="store_true", help="keep the simulated captures")
+    p.add_argument("--baseline-hops", type=int, default=4, help="hops timed per receiver for the baseline")
+    p.add_argument("--rss", type=float, default=0.0,
+                   help="also measure peak RSS on a capture of this many seconds (e.g. 60); 0: skip")
+    args = p.parse_args(argv)
+    config = FrontendConfig()
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for flight in args.flights.split(","):
+        for seed in (int(s) for s in args.seeds.split(",")):
+            cap = args.out / f"{flight}_{seed}"
+            if cap.exists():
+                shutil.rmtree(cap)
+            t0 = time.perf_counter()
+            info = write_iq_capture(cap, Scenario(flight, "paper", seed), IqSimConfig(mover=args.mover))
+            sim_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            result = process_capture(cap, config)
+            fe_s = time.perf_counter() - t0
+            ev = evaluate(cap, result, config)
+            base_load = time_baseline(cap, config, args.baseline_hops)
+            fast_rt = info["duration_s"] / fe_s
+            base_rt = 1.0 / base_load
+            row = {"flight": flight, "seed": seed, **ev, "simulate_s": round(sim_s, 1),
+                   "frontend_s": round(fe_s, 2), "realtime_x": round(fast_rt, 2),
+                   "baseline_realtime_x": round(base_rt, 3), "speedup_vs_baseline": round(fast_rt / base_rt, 1)}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+            if not args.keep:
+                shutil.rmtree(cap)
+    summary = {
+        "config": "FrontendConfig() defaults; IqSimConfig() defaults (2.5 MS/s, 3 receivers)",
+        "cpu_count": os.cpu_count(),
+        "rmse_hz_max": max(r["rmse_hz"] for r in rows),
+        "detected_fraction_min": min(r["detected_fraction"] for r in rows),
+        "captured_by_mover_total": sum(r["captured_by_mover"] for r in rows),
+        "realtime_x_min": min(r["realtime_x"] for r in rows),
+        "speedup_vs_baseline_min": min(r["speedup_vs_baseline"] for r in rows),
+    }
+    if args.rss > 0:
+        cap = args.out / "long"
+        if cap.exists():
+            shutil.rmtree(cap)
+        write_iq_capture(cap, Scenario("curve", "paper", 1), IqSimConfig(duration_s=args.rss, mover="none"))
+        summary["peak_rss_bytes"] = peak_rss_frontend(cap, args.out / "long_out")
+        summary["rss_capture_s"] = args.rss
+        if not args.keep:
+            shutil.rmtree(cap)
+    print(json.dumps({"summary": summary}))
+    (args.out / "summary.json").write_text(json.dumps({"rows": rows, "summary": summary}, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
