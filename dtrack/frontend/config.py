@@ -79,6 +79,8 @@ class FrontendConfig:
         Association gate, in innovation standard deviations.
     gate_min_hz : float
         Smallest gate half width, Hz.
+    gate_max_hz : float
+        Largest gate half width, Hz (however long the track coasted).
     coast_max_s : float
         A track survives this long without an associated detection, s.
     confirm_hits : int
@@ -116,11 +118,12 @@ class FrontendConfig:
     line_width_hz: float = 3.0
     line_orders: int = 5
     line_sidelobe_margin_db: float = 6.0
-    track_q_hz2_s3: float = 200.0
+    track_q_hz2_s3: float = 30.0
     meas_sigma_scale: float = 1.5
     meas_sigma_floor_hz: float = 0.05
     gate_sigma: float = 4.0
     gate_min_hz: float = 1.5
+    gate_max_hz: float = 5.0
     coast_max_s: float = 1.5
     confirm_hits: int = 4
     init_gate_hz: float = 3.0
@@ -131,7 +134,7 @@ class FrontendConfig:
     def __post_init__(self):
         where = "frontend"
         positive = ("window_s", "hop_s", "block_s", "doppler_max_hz", "cfar_gamma", "cfar_half_length_hz",
-                    "line_width_hz", "track_q_hz2_s3", "meas_sigma_scale", "meas_sigma_floor_hz",
+                    "line_width_hz", "track_q_hz2_s3", "gate_max_hz", "meas_sigma_scale", "meas_sigma_floor_hz",
                     "gate_sigma", "init_gate_hz", "max_doppler_rate_hz_s")
         for name in positive:
             if not getattr(self, name) > 0:

@@ -148,8 +148,12 @@ def refine_near_zero(spectrum, doppler_hz, f0_hz, response, window_s, min_abs_hz
 
     Returns
     -------
-    float
+    f_hz : float
         Refined Doppler, Hz (NaN when the fit fails).
+    target_share : float
+        Share of the energy near the peak that the moving component explains
+        beyond the zero-Doppler one alone (small: the peak is cancellation
+        residue, not an echo).
     """
     from scipy.optimize import minimize_scalar
 
@@ -183,7 +187,10 @@ def refine_near_zero(spectrum, doppler_hz, f0_hz, response, window_s, min_abs_hz
         a, b = sorted((f0_hz - 4 * df, f0_hz + 4 * df + 1.0))
         a, b = min(a, -lo - df), min(b, -lo)
     res = minimize_scalar(cost, bounds=(a, b), method="bounded", options={"xatol": 1e-3})
-    return float(res.x) if res.success else float("nan")
+    if not res.success:
+        return float("nan"), 0.0
+    dc_only = ss - abs(h0s) ** 2 / h00
+    return float(res.x), float((dc_only - res.fun) / ss)
 
 
 def local_peaks(power, mask):
@@ -235,11 +242,15 @@ def find_candidates(doppler_hz, power, config, spectrum=None, response=None):
     if spectrum is not None and response is not None and c.near_zero_refine_hz > 0:
         T = c.window_s
         near = np.flatnonzero(np.abs(f) < c.near_zero_refine_hz)
+        residue = np.zeros(len(f), dtype=bool)
         for j in near[np.argsort(peak_power[near])[::-1][:3]]:      # the strongest three
-            fj = refine_near_zero(spectrum, doppler_hz, f[j], response, T)
+            fj, share = refine_near_zero(spectrum, doppler_hz, f[j], response, T)
             if np.isfinite(fj):
                 f[j] = fj
+            residue[j] = share < 0.5
     keep = (np.abs(f) >= c.zero_doppler_exclusion_hz) & (np.abs(f) <= c.doppler_max_hz)
+    if spectrum is not None and response is not None and c.near_zero_refine_hz > 0:
+        keep &= ~residue
     if c.line_spacing_hz > 0 and c.line_orders > 0:
         orders = np.concatenate([-np.arange(1, c.line_orders + 1), np.arange(1, c.line_orders + 1)])
         # Fixed lines of the illuminator itself (what cancellation left of them).

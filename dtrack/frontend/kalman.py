@@ -15,7 +15,14 @@ associates the *nearest* candidate (not the strongest: a stronger second
 mover crossing the drone's Doppler must not capture the track), coasts
 through misses and drops the track after ``coast_max_s``.  A new track needs
 ``confirm_hits`` consecutive detections, each within ``init_gate_hz`` of the
-previous one's extrapolation, with a Doppler rate a drone can have.  Its
+previous one's extrapolation, with a Doppler rate a drone can have.
+
+Other movers: candidates not taken by the track are followed as tentatives
+all the time.  One that was seen while the track was being updated
+(``concurrent``) is a different object: it may neither be associated with the
+track nor confirmed as a new one, so a stronger mover that crosses the
+drone's Doppler, or stays while the drone hides near zero Doppler, does not
+take the track over.  Its
 filtered state is the online output; :func:`rts_smooth` gives the batch
 (smoothed) output over each track's span.
 """
@@ -168,8 +175,15 @@ class DopplerTracker:
                 s = np.array([self._sigma(v) for v in cand_snr_db])
                 S = self.P[0, 0] + s**2
                 nu = cand_hz - self.x[0]
-                gate = np.maximum(c.gate_sigma * np.sqrt(S), c.gate_min_hz)
+                gate = np.clip(c.gate_sigma * np.sqrt(S), c.gate_min_hz, max(c.gate_max_hz, c.gate_min_hz))
                 eligible = np.abs(nu) <= gate
+                if t_s - self.t_update > 3.5 * c.hop_s:
+                    # After a few misses a lone detection is not enough to pick
+                    # the track up again: it must continue a tentative.
+                    lone = np.ones(len(cand_hz), dtype=bool)
+                    for j, tent in claims.items():
+                        lone[j] = len(tent.t_s) < 2
+                    eligible &= ~lone
                 # A detection that continues another established mover whose
                 # Doppler rate the drone cannot have is not the drone's.
                 for j, tent in claims.items():
@@ -227,7 +241,8 @@ class DopplerTracker:
         c = self.c
         ready = []
         for tent in self.tentatives:
-            if tent.t_s[-1] == t_s and len(tent.t_s) >= c.confirm_hits:
+            # a tentative seen alongside the drone's track is another mover
+            if tent.t_s[-1] == t_s and len(tent.t_s) >= c.confirm_hits and tent.concurrent < 2:
                 rate = tent.rate()
                 if abs(rate) <= c.max_doppler_rate_hz_s:
                     ready.append((tent, rate))
