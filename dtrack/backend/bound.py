@@ -58,11 +58,15 @@ Both handle 12 000 states in seconds.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 from scipy.interpolate import CubicSpline
+import scipy.sparse as sp
 from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg.lapack import dpbtrf, dpbtrs
 
 from dtrack.backend.models import ConstantVelocity, layout_windows, make_state_grid, predict_doppler
 from dtrack.errors import DtrackError
@@ -120,6 +124,20 @@ class Bound:
 
 
 # --------------------------------------------------------------------- pieces
+
+def single_threaded_blas(fn):
+    """Run ``fn`` with one BLAS thread.
+
+    Its linear algebra is many small blocks; multi-threaded OpenBLAS spends
+    more time waking and spinning threads than computing (25x slower
+    measured on this 2-core machine under load).
+    """
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with threadpool_limits(limits=1, user_api="blas"):
+            return fn(*args, **kwargs)
+    return wrapper
+
 
 def true_states(truth: Truth, t_s, altitude_m: float | None):
     """True positions and velocities at ``t_s`` (cubic spline of the truth).
@@ -188,7 +206,7 @@ def motion_information(motion: ConstantVelocity, step_s: float, d: int):
 
 def block_tridiagonal_inverse_diagonal(diag, upper):
     """Diagonal blocks of the inverse of a symmetric positive definite
-    block-tridiagonal matrix.
+    block-tridiagonal matrix (or of a stack of them).
 
     Forward elimination ``D_0 = A_0``, ``D_i = A_i - B_{i-1}^T D_{i-1}^{-1}
     B_{i-1}`` then backward ``S_{N-1} = D_{N-1}^{-1}``, ``S_i = D_i^{-1} + W_i
@@ -196,33 +214,34 @@ def block_tridiagonal_inverse_diagonal(diag, upper):
 
     Parameters
     ----------
-    diag : ndarray, shape (N, S, S)
-        Diagonal blocks ``A_i``.
-    upper : ndarray, shape (N - 1, S, S)
+    diag : ndarray, shape (..., N, S, S)
+        Diagonal blocks ``A_i``; leading axes index independent matrices.
+    upper : ndarray, shape (..., N - 1, S, S)
         Blocks ``B_i`` above the diagonal (``A[i, i+1]``).
 
     Returns
     -------
-    ndarray, shape (N, S, S)
+    ndarray, shape (..., N, S, S)
         Diagonal blocks of the inverse.
     """
-    n = len(diag)
+    n = diag.shape[-3]
     d_inv = np.empty_like(diag)
     w = np.empty_like(upper)
-    current = diag[0]
+    current = diag[..., 0, :, :]
     for i in range(n):
         # LU inverse of a small block: as accurate as Cholesky here and
         # without SciPy's per-call overhead, which dominates at this size.
-        d_inv[i] = np.linalg.inv(current)
+        d_inv[..., i, :, :] = np.linalg.inv(current)
         if i < n - 1:
-            w[i] = d_inv[i] @ upper[i]
-            current = diag[i + 1] - upper[i].T @ w[i]
-            current = 0.5 * (current + current.T)
+            w[..., i, :, :] = d_inv[..., i, :, :] @ upper[..., i, :, :]
+            current = diag[..., i + 1, :, :] - np.swapaxes(upper[..., i, :, :], -1, -2) @ w[..., i, :, :]
+            current = 0.5 * (current + np.swapaxes(current, -1, -2))
     out = np.empty_like(diag)
-    out[-1] = d_inv[-1]
+    out[..., -1, :, :] = d_inv[..., -1, :, :]
     for i in range(n - 2, -1, -1):
-        s = d_inv[i] + w[i] @ out[i + 1] @ w[i].T
-        out[i] = 0.5 * (s + s.T)
+        wi = w[..., i, :, :]
+        s = d_inv[..., i, :, :] + wi @ out[..., i + 1, :, :] @ np.swapaxes(wi, -1, -2)
+        out[..., i, :, :] = 0.5 * (s + np.swapaxes(s, -1, -2))
     return out
 
 
@@ -256,15 +275,17 @@ def _add_pairs(diag, upper, s, m, i, j, c):
         accumulate(upper, bi[nxt], rows_i[nxt], cols_j[nxt], c[nxt])
 
 
-def _smoothing(n, d, a, b, h_start, h_end, noise_hz, motion_blocks, prior, chain_starts=(0,)):
+def _smoothing(n, d, a, b, h_start, h_end, noise_hz, motion_blocks, prior, chain_starts=(0,),
+               batch=1, span=None):
     """Position blocks of ``J^{-1}`` for ``n`` states (all data).
 
     ``chain_starts`` lists the states that begin an independent trajectory
-    (no motion factor from the state before, the diffuse prior on it), so
-    many short trajectories go through one block-tridiagonal pass.
+    (no motion factor from the state before, the diffuse prior on it).  With
+    ``batch`` equal chains of ``n / batch`` states, each a multiple of the
+    super-block size ``span``, the chains are inverted as one stack.
     """
     m = 2 * d
-    s = max(1, int(np.max(b - a)) if len(a) else 1)
+    s = span or max(1, int(np.max(b - a)) if len(a) else 1)
     nb = -(-n // s)
     n_pad = nb * s  # extra motion-linked states at the end change no marginal
     size = s * m
@@ -291,7 +312,14 @@ def _smoothing(n, d, a, b, h_start, h_end, noise_hz, motion_blocks, prior, chain
     _add_pairs(diag, upper, s, m, k + 1, k + 1, ll)
     _add_pairs(diag, upper, s, m, k, k + 1, kl)
     _add_pairs(diag, upper, s, m, starts, starts, prior)
-    inv = block_tridiagonal_inverse_diagonal(diag, upper)
+    if batch > 1:
+        # Chains end on block boundaries, so the blocks between them are zero.
+        per = nb // batch
+        full = np.concatenate([upper, np.zeros((1, size, size))]).reshape(batch, per, size, size)
+        inv = block_tridiagonal_inverse_diagonal(diag.reshape(batch, per, size, size),
+                                                 full[:, :-1]).reshape(nb, size, size)
+    else:
+        inv = block_tridiagonal_inverse_diagonal(diag, upper)
     # State j sits in block j // s at offset (j % s) m; keep its position part.
     j = np.arange(n)
     off = (j % s) * m
@@ -363,6 +391,7 @@ def _filtering(n, d, t_grid, t_meas, a, b, h_start, h_end, noise_hz, motion_bloc
 
 # --------------------------------------------------------------------- the API
 
+@single_threaded_blas
 def cramer_rao_bound(site, measurements: DopplerMeasurements, truth: Truth, *, noise_hz: float,
                      window_s: float, motion: ConstantVelocity, step_s: float | None = None,
                      prior_position_std_m: float = DIFFUSE_POSITION_STD_M,
@@ -423,6 +452,7 @@ def cramer_rao_bound(site, measurements: DopplerMeasurements, truth: Truth, *, n
                  float(prior_velocity_std_mps), float(noise_hz), float(window_s), float(grid.step_s))
 
 
+@single_threaded_blas
 def straight_pass_bound(site, centre_m, velocity_mps, *, noise_hz: float, window_s: float,
                         hop_s: float, motion: ConstantVelocity, duration_s: float,
                         prior_position_std_m: float = DIFFUSE_POSITION_STD_M,
@@ -432,8 +462,10 @@ def straight_pass_bound(site, centre_m, velocity_mps, *, noise_hz: float, window
     Each pass lasts ``duration_s``, runs through ``centre_m`` at its midpoint
     with ``velocity_mps`` and is measured by every receiver every ``hop_s``
     (windows of ``window_s``), as :func:`cramer_rao_bound` would see it; the
-    passes are independent trajectories solved in one block-tridiagonal
-    pass.  This is what the layout planner maps.
+    passes share one sparsity pattern, so their information is assembled in
+    one vectorised step and each is factorised as a banded matrix (LAPACK
+    ``pbtrf``, ``O(n w^2)`` for band width ``w``).  This is what the layout
+    planner maps.
 
     Parameters
     ----------
@@ -454,6 +486,14 @@ def straight_pass_bound(site, centre_m, velocity_mps, *, noise_hz: float, window
     centre = np.atleast_2d(np.asarray(centre_m, dtype=float))
     vel = np.atleast_2d(np.asarray(velocity_mps, dtype=float))
     n_pass = len(centre)
+    chunk = 128  # passes assembled at once: bounds the memory of the band arrays
+    if n_pass > chunk:
+        return np.concatenate([
+            straight_pass_bound(site, centre[i:i + chunk], vel[i:i + chunk], noise_hz=noise_hz,
+                                window_s=window_s, hop_s=hop_s, motion=motion, duration_s=duration_s,
+                                prior_position_std_m=prior_position_std_m,
+                                prior_velocity_std_mps=prior_velocity_std_mps)
+            for i in range(0, n_pass, chunk)])
     from dtrack.sim.doppler import measurement_times_s
 
     t_meas = measurement_times_s(duration_s, window_s, hop_s)
@@ -473,14 +513,55 @@ def straight_pass_bound(site, centre_m, velocity_mps, *, noise_hz: float, window
     _, (jpa, jva, jpb, jvb) = predict_doppler(
         pos[:, a][sel], v_all[:, a][sel], pos[:, b][sel], v_all[:, b][sel],
         lay.start_offset_s[None, :, None], lay.end_offset_s[None, :, None], tx, rx, lam, window_s)
-    h_start = np.concatenate([jpa[..., :d], jva[..., :d]], axis=-1).reshape(-1, 2 * d)
-    h_end = np.concatenate([jpb[..., :d], jvb[..., :d]], axis=-1).reshape(-1, 2 * d)
-    offset = (n * np.arange(n_pass))[:, None, None]
-    shape = (n_pass, len(t_meas), len(rx))
-    a_all = np.broadcast_to(a[None, :, None] + offset, shape).ravel()
-    b_all = np.broadcast_to(b[None, :, None] + offset, shape).ravel()
+    h_start = np.concatenate([jpa[..., :d], jva[..., :d]], axis=-1)
+    h_end = np.concatenate([jpb[..., :d], jvb[..., :d]], axis=-1)
+    m = 2 * d
     prior = np.diag(np.r_[np.full(d, prior_position_std_m**-2.0), np.full(d, prior_velocity_std_mps**-2.0)])
-    cov = _smoothing(n * n_pass, d, a_all, b_all, h_start, h_end, noise_hz,
-                     motion_information(motion, hop_s, d), prior, chain_starts=n * np.arange(n_pass))
+    # Every pass has the same sparsity: build the band structure once.  Per
+    # window: its outer products summed over receivers, (pass, window, m, m).
+    inv_var = 1.0 / noise_hz**2
+    same = (a == b)[None, :, None, None]
+    haa = np.einsum("pwri,pwrj->pwij", h_start, h_start)
+    hbb = np.einsum("pwri,pwrj->pwij", h_end, h_end)
+    hab = np.einsum("pwri,pwrj->pwij", h_start, h_end)
+    aa = inv_var * np.where(same, haa + hbb + hab + np.swapaxes(hab, -1, -2), haa)
+    bb = inv_var * np.where(same, 0.0, hbb)
+    ab_ = inv_var * np.where(same, 0.0, hab)
+    kk, kl, ll = motion_information(motion, hop_s, d)
+    k = np.arange(n - 1)
+    pairs_i = np.concatenate([a, b, a, k, k + 1, k, [0]])
+    pairs_j = np.concatenate([a, b, b, k, k + 1, k + 1, [0]])
+    n_w = len(a)
+    values = np.concatenate([aa, bb, ab_], axis=1)  # (pass, 3 windows, m, m)
+    fixed = np.concatenate([np.broadcast_to(kk, (n - 1, m, m)), np.broadcast_to(ll, (n - 1, m, m)),
+                            np.broadcast_to(kl, (n - 1, m, m)), prior[None]])
+    ar = np.arange(m)
+    rows = pairs_i[:, None, None] * m + ar[None, :, None]
+    cols = pairs_j[:, None, None] * m + ar[None, None, :]
+    upper = (rows <= cols)
+    width = int(np.max(cols - rows))
+    size = n * m
+    band_index = ((width + rows - cols) * size + cols)
+    n_data = 3 * n_w
+    scatter_data = sp.csr_matrix((np.ones(int(upper[:n_data].sum())),
+                                  (np.arange(int(upper[:n_data].sum())), band_index[:n_data][upper[:n_data]])),
+                                 shape=(int(upper[:n_data].sum()), (width + 1) * size))
+    band_fixed = np.bincount(band_index[n_data:][upper[n_data:]], fixed[upper[n_data:]],
+                             minlength=(width + 1) * size)
+    # (band x entries) sparse times (entries x passes) dense: the scatter-add.
+    band = (scatter_data.T @ values.reshape(n_pass, -1)[:, upper[:n_data].ravel()].T).T + band_fixed[None]
+    band = band.reshape(n_pass, width + 1, size)
     k_mid = int(np.argmin(np.abs(tau)))
-    return cov[n * np.arange(n_pass) + k_mid]
+    unit = np.zeros((size, d))
+    unit[k_mid * m + np.arange(d), np.arange(d)] = 1.0
+    out = np.empty((n_pass, d, d))
+    band = np.ascontiguousarray(band)
+    for i in range(n_pass):
+        # LAPACK directly: SciPy's cholesky_banded wrapper costs 5x the work here.
+        factor, info = dpbtrf(band[i], lower=0)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"pass {i}: information not positive definite (dpbtrf info {info})")
+        x, info = dpbtrs(factor, unit, lower=0)
+        c = x[k_mid * m:k_mid * m + d]
+        out[i] = 0.5 * (c + c.T)
+    return out

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dtrack.backend.bound import block_tridiagonal_inverse_diagonal
+from dtrack.backend.bound import block_tridiagonal_inverse_diagonal, single_threaded_blas
 from dtrack.backend.models import infer_step_s
 from dtrack.errors import UnobservableError
 from dtrack.geometry import bistatic_doppler_jacobians
@@ -261,6 +261,7 @@ def _lm_batch(problem: _Problem, y, max_iterations):
     return y, cost, iterations
 
 
+@single_threaded_blas
 def seed_method(site, measurements: DopplerMeasurements, config: SeedConfig = SeedConfig()) -> SeedResult:
     """Run the seed's multi-start LM (see module doc).
 
