@@ -72,7 +72,8 @@ def baseline_hop(rec, n0, config: FrontendConfig):
 
 
 def time_baseline(capture_dir, config, hops=4):
-    """Seconds of baseline work per second of capture (all receivers)."""
+    """Seconds of baseline work per second of capture (all receivers), wall
+    clock, assuming its receivers run in parallel on ``workers`` cores."""
     from threadpoolctl import threadpool_limits
     cap = read_capture(capture_dir)
     total = 0.0
@@ -105,18 +106,48 @@ def evaluate(capture_dir, result, config):
         mover = mover_dopplers_hz(site, info, sim_cfg, t, config.window_s)[i]
         near_mover = np.isfinite(mover) & (np.abs(f - mover) < np.abs(err)) & (np.abs(err) > 2.0)
         captured += int(near_mover.sum())
+        t_all = result.instants_s
+        visible = np.abs(mean_dopplers_hz(site, flight, t_all, config.window_s)[i]) >= 2.0 / config.window_s
+        have = np.isin(np.round(t_all, 6), np.round(t, 6))
+        vis_frac = float(have[visible].mean()) if visible.any() else None
         tr, fr = result.raw.for_receiver(rid)
         raw_err = fr - mean_dopplers_hz(site, flight, tr, config.window_s)[i]
         per_rx[rid] = {"rmse_hz": float(np.sqrt(np.mean(err**2))) if len(err) else None,
                        "median_abs_hz": float(np.median(np.abs(err))) if len(err) else None,
                        "raw_rmse_hz": float(np.sqrt(np.mean(raw_err**2))) if len(raw_err) else None,
                        "detected_fraction": len(t) / n_inst, "raw_detected_fraction": len(tr) / n_inst,
+                       "detected_fraction_visible": vis_frac,
                        "captured_by_mover": int(near_mover.sum()),
                        "median_snr_db": float(np.median(m.snr_db[m.receiver == rid])) if len(t) else None}
     err = np.concatenate(all_err)
+    vis = [v["detected_fraction_visible"] for v in per_rx.values() if v["detected_fraction_visible"] is not None]
     return {"rmse_hz": float(np.sqrt(np.mean(err**2))), "p95_abs_hz": float(np.percentile(np.abs(err), 95)),
             "detected_fraction": len(m) / (n_inst * len(site.receivers)),
+            "detected_fraction_visible": float(np.mean(vis)) if vis else None,
             "captured_by_mover": captured, "receivers": per_rx, "duration_s": info["duration_s"]}
+
+
+def write_noise_capture(out_dir, duration_s, sample_rate_hz=2.5e6):
+    """A long capture in the contract's format fast: the paper site, ci16 noise
+    (memory use does not depend on the content; writing takes seconds, not the
+    simulator's minutes)."""
+    from dtrack.io.capture import RecordingWriter
+    from dtrack.io.site import write_site
+    from dtrack.sim.scenarios import make_site
+    site = make_site("paper")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_site(out / "site.json", site)
+    rng = np.random.default_rng(0)
+    chunk = int(sample_rate_hz * 0.5)
+    for i, rx in enumerate(site.receivers):
+        w = RecordingWriter(out / rx.recording, "ci16_le", sample_rate_hz, site.illuminator_of(rx).carrier_hz,
+                            f"2026-03-14T10:00:00.00{i}Z", scale=(1000.0, 1000.0))
+        for _ in range(int(duration_s / 0.5)):
+            z = rng.standard_normal((4, chunk), dtype=np.float32)
+            w.write((z[0] + 1j * z[1]).astype(np.complex64), (z[2] + 1j * z[3]).astype(np.complex64))
+        w.close()
+    return out
 
 
 def peak_rss_frontend(capture_dir, out_dir):
@@ -137,12 +168,14 @@ def main(argv=None):
     p.add_argument("--keep", action="store_true", help="keep the simulated captures")
     p.add_argument("--baseline-hops", type=int, default=4, help="hops timed per receiver for the baseline")
     p.add_argument("--rss", type=float, default=0.0,
-                   help="also measure peak RSS on a capture of this many seconds (e.g. 60); 0: skip")
+                   help="also measure the peak RSS of scripts/frontend.py on a noise capture of this many "
+                        "seconds (3 receivers, 2.5 MS/s, ci16; e.g. 60); 0: skip")
+    p.add_argument("--rss-only", action="store_true", help="skip the flights, only the RSS measurement")
     args = p.parse_args(argv)
     config = FrontendConfig()
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for flight in args.flights.split(","):
+    for flight in ([] if args.rss_only else args.flights.split(",")):
         for seed in (int(s) for s in args.seeds.split(",")):
             cap = args.out / f"{flight}_{seed}"
             if cap.exists():
@@ -150,15 +183,17 @@ def main(argv=None):
             t0 = time.perf_counter()
             info = write_iq_capture(cap, Scenario(flight, "paper", seed), IqSimConfig(mover=args.mover))
             sim_s = time.perf_counter() - t0
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             result = process_capture(cap, config)
-            fe_s = time.perf_counter() - t0
+            fe_s, fe_cpu = time.perf_counter() - t0, time.process_time() - c0
             ev = evaluate(cap, result, config)
             base_load = time_baseline(cap, config, args.baseline_hops)
             fast_rt = info["duration_s"] / fe_s
             base_rt = 1.0 / base_load
             row = {"flight": flight, "seed": seed, **ev, "simulate_s": round(sim_s, 1),
-                   "frontend_s": round(fe_s, 2), "realtime_x": round(fast_rt, 2),
+                   "frontend_s": round(fe_s, 2), "frontend_cpu_s": round(fe_cpu, 2),
+                   "load_avg_1min": round(os.getloadavg()[0], 2), "realtime_x": round(fast_rt, 2),
+                   "realtime_x_per_cpu_second": round(info["duration_s"] / fe_cpu, 2),
                    "baseline_realtime_x": round(base_rt, 3), "speedup_vs_baseline": round(fast_rt / base_rt, 1)}
             rows.append(row)
             print(json.dumps(row), flush=True)
@@ -167,18 +202,24 @@ def main(argv=None):
     summary = {
         "config": "FrontendConfig() defaults; IqSimConfig() defaults (2.5 MS/s, 3 receivers)",
         "cpu_count": os.cpu_count(),
+    }
+    if rows:
+        summary.update({
         "rmse_hz_max": max(r["rmse_hz"] for r in rows),
         "detected_fraction_min": min(r["detected_fraction"] for r in rows),
+        "detected_fraction_visible_min": min(r["detected_fraction_visible"] for r in rows),
         "captured_by_mover_total": sum(r["captured_by_mover"] for r in rows),
         "realtime_x_min": min(r["realtime_x"] for r in rows),
         "speedup_vs_baseline_min": min(r["speedup_vs_baseline"] for r in rows),
-    }
+        })
     if args.rss > 0:
         cap = args.out / "long"
         if cap.exists():
             shutil.rmtree(cap)
-        write_iq_capture(cap, Scenario("curve", "paper", 1), IqSimConfig(duration_s=args.rss, mover="none"))
+        write_noise_capture(cap, args.rss)
+        t0 = time.perf_counter()
         summary["peak_rss_bytes"] = peak_rss_frontend(cap, args.out / "long_out")
+        summary["rss_run_s"] = round(time.perf_counter() - t0, 1)
         summary["rss_capture_s"] = args.rss
         if not args.keep:
             shutil.rmtree(cap)

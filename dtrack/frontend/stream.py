@@ -86,8 +86,6 @@ class ReceiverFrontend:
         self.taper = taper_window(c.taper, self.W)
         self.doppler = np.fft.fftshift(np.fft.fftfreq(self.nfft, d=c.block_s))
         self.span = np.abs(self.doppler) <= c.doppler_max_hz
-        # per-block cross terms at every lag only where the columns need them
-        self.cross_blocks = bool(c.doppler_columns or c.delay_search_samples)
         self.response = TaperResponse(self.taper, c.block_s, max(4 * c.near_zero_refine_hz, 20.0))
         # First instant whose window starts inside the recording, and the last.
         self.k_first = int(math.ceil(recording.start_s / c.hop_s - 1e-9))
@@ -111,7 +109,7 @@ class ReceiverFrontend:
     def _advance(self, n_blocks):
         n = n_blocks * self.L
         ref, surv = self.rec.read(self.next_sample, n)
-        q, x = block_lag_products(ref, surv, self.K, self.L, self.history, self.cross_blocks)
+        q, x = block_lag_products(ref, surv, self.K, self.L, self.history)
         if self.K > 1:
             self.history = ref[-(self.K - 1):].copy()
         self.next_sample += n

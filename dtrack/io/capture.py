@@ -123,7 +123,7 @@ class Recording:
         Returns
         -------
         reference, surveillance : ndarray of complex64, shape (count,)
-            Views into one converted buffer (stride of two samples);
+            Contiguous (the front end's kernels are twice as fast on them);
             ``ci16_le`` values are kept in integer units (no scaling: the front
             end only uses ratios).
         """
@@ -140,7 +140,7 @@ class Recording:
                 # one contiguous int16 -> float32 pass for both channels
                 buf[a:b].view(np.float32)[:] = mm
             del mm
-        return buf[:, 0], buf[:, 1]
+        return np.ascontiguousarray(buf[:, 0]), np.ascontiguousarray(buf[:, 1])
 
     def iter_chunks(self, chunk_samples: int):
         """Yield ``(start, reference, surveillance)`` over the whole recording."""
