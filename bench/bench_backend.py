@@ -138,18 +138,26 @@ def section_accuracy(args, out):
 def section_robust(args, out):
     cfg = BackendConfig()
     dirty_sim = DopplerSimConfig(outlier_fraction=0.05, dropout_probability=0.10)
-    clean_e, dirty_e = [], []
+    clean_e, dirty_e, clean_b, dirty_b, rejected = [], [], [], [], []
     for flight in ("V", "L", "U"):
         for seed in range(args.robust_seeds):
-            for sim, bucket in ((DopplerSimConfig(), clean_e), (dirty_sim, dirty_e)):
+            for sim, bucket, bb in ((DopplerSimConfig(), clean_e, clean_b), (dirty_sim, dirty_e, dirty_b)):
                 site, fl, meas = case(flight, "paper", seed, sim)
                 r = run_batch(site, meas, cfg)
                 err, _ = errors_and_nees(r["problem"], r["solution"].x, r["covariance"], fl)
                 bucket.append(err)
+                # the bound of the Dopplers that survived (dropouts remove information)
+                b = smoothing_bound(site, meas, fl, cfg, r["problem"])
+                bb.append(b.smoothing_cov_m2)
+                if bucket is dirty_e:
+                    rejected.append(r["rejected"] / len(meas))
     c90 = float(np.percentile(np.concatenate(clean_e), 90))
     d90 = float(np.percentile(np.concatenate(dirty_e), 90))
+    cb = bound_error_quantile_m(np.concatenate(clean_b), 0.9)
+    db = bound_error_quantile_m(np.concatenate(dirty_b), 0.9)
     out["robust"] = {"runs": len(clean_e), "clean_p90_m": c90, "dirty_p90_m": d90,
-                     "rise": d90 / c90 - 1.0}
+                     "rise": d90 / c90 - 1.0, "bound_clean_p90_m": cb, "bound_dirty_p90_m": db,
+                     "bound_rise": db / cb - 1.0, "rejected_fraction_mean": float(np.mean(rejected))}
     print(json.dumps(out["robust"]), flush=True)
 
 

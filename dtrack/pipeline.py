@@ -43,6 +43,31 @@ def _track_from_states(problem, x, cov) -> Track:
     return Track(problem.grid.t_s.copy(), x[:, :d].copy(), x[:, d:].copy(), cov[:, :d, :d].copy())
 
 
+def reject_outliers(site, measurements: DopplerMeasurements, problem, x, config: BackendConfig):
+    """Drop gross outliers after a robust solve and re-solve on the rest.
+
+    A Doppler whose residual at ``x`` exceeds ``config.reject_sigma *
+    config.noise_hz`` is dropped (a robust loss bounds an outlier's pull but
+    still feels it); LM restarts from ``x`` on the inliers.
+
+    Returns
+    -------
+    problem, BatchResult, n_rejected
+    """
+    err, _ = problem.doppler_residuals(x)
+    keep = np.abs(err) <= config.reject_sigma * config.noise_hz
+    n_rejected = int((~keep).sum())
+    if config.reject_sigma <= 0 or n_rejected == 0:
+        return problem, solve_batch(problem, x, max_iterations=config.max_iterations), 0
+    inliers = DopplerMeasurements(measurements.t_s[keep], measurements.receiver[keep],
+                                  measurements.doppler_hz[keep])
+    pr = build_problem(site, inliers, config, step_s=problem.grid.step_s)
+    if pr.grid.n != problem.grid.n or abs(pr.grid.t0_s - problem.grid.t0_s) > 1e-9:
+        # rejection at the very ends changed the grid: keep the robust solution
+        return problem, solve_batch(problem, x, max_iterations=config.max_iterations), 0
+    return pr, solve_batch(pr, x, max_iterations=config.max_iterations), n_rejected
+
+
 def run_batch(site, measurements: DopplerMeasurements, config: BackendConfig) -> dict:
     """Batch mode: initialiser, LM on the whole graph, Marginals; multi-start fallback."""
     t0 = time.perf_counter()
@@ -62,10 +87,10 @@ def run_batch(site, measurements: DopplerMeasurements, config: BackendConfig) ->
         if rank < best_rank:
             best, best_rank = res, rank
     t1 = time.perf_counter()
-    final = solve_batch(problem, best.solution.x, max_iterations=config.max_iterations)
+    problem, final, rejected = reject_outliers(site, measurements, problem, best.solution.x, config)
     t2 = time.perf_counter()
     test = chi_square_test(problem, final.solution.cost, config.chi2_confidence)
-    return {"problem": problem, "init": init, "solution": final.solution,
+    return {"problem": problem, "init": init, "solution": final.solution, "rejected": rejected,
             "covariance": final.covariance, "test": test, "online": None,
             "timings_s": {"initialiser": init.elapsed_s, "solve": t1 - t0 - init.elapsed_s,
                           "covariance": final.covariance_s, "total": t2 - t0},
@@ -75,14 +100,22 @@ def run_batch(site, measurements: DopplerMeasurements, config: BackendConfig) ->
 def run_online(site, batches, config: BackendConfig) -> dict:
     """Online mode on a stream of per-instant batches."""
     t0 = time.perf_counter()
-    online, smoothed = track_online(site, batches, config)
-    t1 = time.perf_counter()
+    online, _ = track_online(site, batches, config, smooth=False)
+    t_online = time.perf_counter()
     problem = online.problem
+    # the whole smoothed track: LM on the full graph from the online estimates
+    smoothed = solve_batch(problem, online.x_online, max_iterations=config.max_iterations,
+                           covariances=False)
+    meas = DopplerMeasurements(problem.t_s, np.array(site.receiver_ids)[problem.receiver_index],
+                               problem.doppler_hz)
+    problem, smoothed, rejected = reject_outliers(site, meas, problem, smoothed.solution.x, config)
+    t1 = time.perf_counter()
     test = chi_square_test(problem, smoothed.solution.cost, config.chi2_confidence)
-    return {"problem": problem, "init": online.init, "solution": smoothed.solution,
+    return {"problem": problem, "init": online.init, "solution": smoothed.solution, "rejected": rejected,
             "covariance": smoothed.covariance, "test": test, "online": online,
             "timings_s": {"initialiser": online.init.elapsed_s, "total": t1 - t0,
-                          "final_smoothing": smoothed.solve_s + smoothed.covariance_s}}
+                          "online": t_online - t0,
+                          "final_smoothing": t1 - t_online}}
 
 
 def track_measurements(site, source, config: BackendConfig) -> dict:
@@ -193,6 +226,7 @@ def track_case(case_dir, out_dir, config: BackendConfig = BackendConfig(), *,
         "final_test": result["test"].to_dict(),
         "trustworthy": bool(result["test"].passed),
         "iterations": result["solution"].iterations,
+        "rejected_outliers": result["rejected"],
     }
     if online is not None:
         otrack = Track(online.t_s, online.position_m, online.velocity_mps, online.covariance_m2,

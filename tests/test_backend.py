@@ -169,6 +169,19 @@ def test_online_smoothed_track_agrees_with_batch_within_a_centimetre():
     assert np.percentile(err, 90) < 3.0
 
 
+def test_pipeline_online_final_track_equals_batch_with_outliers():
+    """Same rejection and re-solve in both modes: the smoothed tracks agree."""
+    from dtrack.pipeline import run_batch, run_online
+    site, flight, meas = _case("U", seed=4, outlier_fraction=0.05, dropout_probability=0.1)
+    cfg = BackendConfig()
+    b = run_batch(site, meas, cfg)
+    o = run_online(site, batches_from_measurements(meas), cfg)
+    assert b["rejected"] > 0 and b["rejected"] == o["rejected"]
+    assert np.abs(b["solution"].x[:, :2] - o["solution"].x[:, :2]).max() < 0.01
+    err = np.linalg.norm(b["solution"].x[:, :2] - flight.position_at(b["problem"].grid.t_s)[:, :2], axis=1)
+    assert np.percentile(err, 90) < 1.5
+
+
 def test_failed_update_does_not_lose_the_track():
     site, flight, meas = _case("L", seed=2)
 

@@ -40,6 +40,10 @@ class BackendConfig:
         ``none``, ``huber`` or ``cauchy`` loss on the Doppler factors.
     robust_k : float
         Threshold of the robust loss, in sigmas.
+    reject_sigma : float
+        After the robust solve, Dopplers whose residual exceeds this many
+        ``noise_hz`` are dropped as gross outliers and the track re-solved on
+        the rest (0 disables).  Applies to batch and to the final smoothed track.
     lag_s : float
         Lag of the online fixed-lag smoother, s.
     relinearize_threshold : float
@@ -82,6 +86,7 @@ class BackendConfig:
     window_s: float = 0.5
     robust: str = "huber"
     robust_k: float = 1.345
+    reject_sigma: float = 4.0
     lag_s: float = 1.0
     relinearize_threshold: float = 0.03
     startup_s: float = 4.0
@@ -110,7 +115,7 @@ class BackendConfig:
                      "init_horizon_s", "recheck_s", "relinearize_threshold", "region_wall_m"):
             if not getattr(self, name) > 0:
                 bad(name, f"expected a positive number, got {getattr(self, name)}")
-        for name in ("window_s", "startup_s", "init_margin_m", "hypothesis_delta",
+        for name in ("window_s", "startup_s", "init_margin_m", "hypothesis_delta", "reject_sigma",
                      "recheck_until_s"):
             if not getattr(self, name) >= 0:
                 bad(name, f"expected a number >= 0, got {getattr(self, name)}")
