@@ -223,3 +223,15 @@ def test_config_toml_and_flags_map_one_to_one():
     args = p.parse_args(["--cfar-gamma", "20", "--no-workers"] if False else ["--cfar-gamma", "20"])
     assert resolve(FrontendConfig, args, {"frontend": {"cfar_gamma": 5.0, "hop_s": 0.1}}, "frontend") == \
         FrontendConfig(cfar_gamma=20.0, hop_s=0.1)
+
+
+def test_smallest_of_cfar_sees_a_weak_echo_beside_a_strong_one():
+    rng = np.random.default_rng(8)
+    p = rng.exponential(1.0, size=4096)
+    C, G = 32, 4
+    p[2000] = 10 ** 4.0        # a car, 40 dB
+    p[2000 + 20] = 10 ** 1.5   # the drone, 15 dB, inside the car's training cells
+    ca, _ = ca_cfar(p, 12.0, C, G, mode="ca")
+    so, _ = ca_cfar(p, 12.0, C, G, mode="so")
+    assert ca[2000] and so[2000]
+    assert not ca[2020] and so[2020]

@@ -49,8 +49,12 @@ class InstantResult:
     snr_db: np.ndarray
     power_db: np.ndarray        # CAF over the plotted span, dB over the noise floor
     step: object = None         # kalman.TrackStep
-    noise_at: object = None     # callable f -> noise power (for SNR of filled instants)
-    power_at: object = None
+    snr_span_db: np.ndarray = None   # CAF over the CFAR noise estimate on the span, dB (SNR of filled instants)
+    span_hz: np.ndarray = None
+
+    def snr_at(self, f_hz):
+        """CAF power over the CFAR noise at Doppler ``f_hz``, dB."""
+        return float(np.interp(f_hz, self.span_hz, self.snr_span_db))
 
 
 class ReceiverFrontend:
@@ -141,14 +145,8 @@ class ReceiverFrontend:
         step = self.tracker.step(t, cand_f, cand_snr)
         floor = np.median(noise)
         span_db = (10 * np.log10(np.maximum(power[self.span], 1e-300) / floor)).astype(np.float32)
-        dop = self.doppler
-
-        def noise_at(f):
-            return np.interp(f, dop, noise)
-
-        def power_at(f):
-            return np.interp(f, dop, power)
-        return InstantResult(t, cand_f, cand_snr, span_db, step, noise_at, power_at)
+        snr_span = (10 * np.log10(np.maximum(power[self.span], 1e-300) / noise[self.span])).astype(np.float32)
+        return InstantResult(t, cand_f, cand_snr, span_db, step, snr_span, self.doppler[self.span])
 
 
 def _instants(frontends):
@@ -252,7 +250,7 @@ def _smooth_receiver(config, steps, results_by_t):
                 s = snr[j]
             else:  # SNR of the CAF at the filled Doppler
                 res = results_by_t.get(round(t, 9))
-                s = 10 * np.log10(max(res.power_at(xs[j, 0]), 1e-300) / res.noise_at(xs[j, 0])) if res else 0.0
+                s = res.snr_at(xs[j, 0]) if res else 0.0
             out_t.append(t)
             out_f.append(xs[j, 0])
             out_s.append(s)
