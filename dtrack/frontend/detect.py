@@ -155,42 +155,42 @@ def refine_near_zero(spectrum, doppler_hz, f0_hz, response, window_s, min_abs_hz
         beyond the zero-Doppler one alone (small: the peak is cancellation
         residue, not an echo).
     """
-    from scipy.optimize import minimize_scalar
-
     df = doppler_hz[1] - doppler_hz[0]
     lo = min_abs_hz if min_abs_hz is not None else 0.5 / window_s
     half = 3.0 / window_s
     sel = np.flatnonzero(np.abs(doppler_hz - f0_hz) <= half)
     nu, S = doppler_hz[sel], spectrum[sel]
     H0 = response(nu)
-
     h00 = np.vdot(H0, H0).real
     h0s = np.vdot(H0, S)
     ss = np.vdot(S, S).real
-
-    def cost(f):
-        # residual energy of the 2-column least squares, in closed form
-        g = response(nu - f)
-        gg, g0, gs = np.vdot(g, g).real, np.vdot(g, H0), np.vdot(g, S)
-        det = gg * h00 - abs(g0) ** 2
-        if det <= 1e-12 * gg * h00:
-            return ss
-        # explained = [gs, h0s]^H M^-1 [gs, h0s],  M = [[gg, g0], [conj(g0), h00]]
-        explained = (h00 * abs(gs) ** 2 + gg * abs(h0s) ** 2 - 2 * (np.conj(gs) * g0 * h0s).real) / det
-        return float(ss - explained)
-
-    sign = 1.0 if f0_hz >= 0 else -1.0
-    a, b = sorted((f0_hz - 4 * df - 1.0, f0_hz + 4 * df))
-    if sign > 0:
-        a, b = max(a, lo), max(b, lo + df)
+    if f0_hz >= 0:
+        a, b = max(f0_hz - 4 * df - 1.0, lo), max(f0_hz + 4 * df, lo + df)
     else:
-        a, b = sorted((f0_hz - 4 * df, f0_hz + 4 * df + 1.0))
-        a, b = min(a, -lo - df), min(b, -lo)
-    res = minimize_scalar(cost, bounds=(a, b), method="bounded", options={"xatol": 1e-3})
-    if not res.success:
-        return float("nan"), 0.0
+        a, b = min(f0_hz - 4 * df, -lo - df), min(f0_hz + 4 * df + 1.0, -lo)
+    # Residual energy of the 2-column least squares, in closed form, for a
+    # grid of f at once; then a parabola through the best three.
+    f = np.linspace(a, b, 61)
+    G = response(nu[None, :] - f[:, None])                       # (n_f, n_bins)
+    gg = np.einsum("fi,fi->f", G.conj(), G).real
+    g0 = G.conj() @ H0
+    gs = G.conj() @ S
+    det = gg * h00 - np.abs(g0) ** 2
+    ok = det > 1e-12 * gg * h00
+    explained = np.where(ok, (h00 * np.abs(gs) ** 2 + gg * abs(h0s) ** 2
+                              - 2 * (np.conj(gs) * g0 * h0s).real) / np.where(ok, det, 1.0), 0.0)
+    cost = ss - explained
+    k = int(np.argmin(cost))
+    f_best, c_best = f[k], cost[k]
+    if 0 < k < len(f) - 1:
+        c1, c2, c3 = cost[k - 1], cost[k], cost[k + 1]
+        den = c1 - 2 * c2 + c3
+        if den > 0:
+            step = f[1] - f[0]
+            f_best = f[k] + 0.5 * (c1 - c3) / den * step
+            c_best = c2 - 0.125 * (c1 - c3) ** 2 / den
     dc_only = ss - abs(h0s) ** 2 / h00
-    return float(res.x), float((dc_only - res.fun) / ss)
+    return float(f_best), float((dc_only - c_best) / ss)
 
 
 def local_peaks(power, mask):
