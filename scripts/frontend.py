@@ -33,7 +33,7 @@ def run_frontend(capture, out, config: FrontendConfig, plots=True, progress=True
 
     from dtrack.frontend import process_capture
     from dtrack.io.capture import read_capture
-    from dtrack.io.tables import read_truth, write_dopplers
+    from dtrack.io.tables import write_dopplers
 
     capture, out = Path(capture), Path(out)
     cap = read_capture(capture)
@@ -43,30 +43,8 @@ def run_frontend(capture, out, config: FrontendConfig, plots=True, progress=True
     write_dopplers(out / "dopplers.csv", result.measurements, protected=inputs)
     written = [str(out / "dopplers.csv")]
     if plots:
-        from dtrack.geometry import window_mean_doppler_hz
-        from dtrack.plots.spectrogram import plot_spectrogram
-        truth = None
-        if (capture / "truth.csv").exists():
-            tr = read_truth(capture / "truth.csv")
-            pos = tr.position_m
-            if pos.shape[1] == 2:
-                pos = np.column_stack([pos, np.full(len(pos), cap.site.target_altitude_m or 0.0)])
-            truth = (tr.t_s, pos)
-        rx_m, tx_m, lam = cap.site.receiver_arrays()
-        for i, rid in enumerate(cap.site.receiver_ids):
-            spec = result.spectrogram[rid]
-            td = None
-            if truth is not None and len(spec.t_s):
-                t = spec.t_s
-                h = config.window_s / 2
-                ok = (t - h >= truth[0][0]) & (t + h <= truth[0][-1])
-                p0 = np.stack([np.interp(t[ok] - h, truth[0], truth[1][:, j]) for j in range(3)], 1)
-                p1 = np.stack([np.interp(t[ok] + h, truth[0], truth[1][:, j]) for j in range(3)], 1)
-                td = (t[ok], window_mean_doppler_hz(p0, p1, tx_m[i], rx_m[i], lam[i], config.window_s))
-            path = out / f"spectrogram_{rid}.png"
-            plot_spectrogram(path, spec, result.raw.for_receiver(rid), result.measurements.for_receiver(rid),
-                             rid, td)
-            written.append(str(path))
+        from dtrack.plots.spectrogram import write_spectrograms
+        written += write_spectrograms(out, capture, result, config.window_s, protected=inputs)
     n_inst = len(result.instants_s)
     return {"dopplers": len(result.measurements), "instants": n_inst,
             "per_receiver": {rid: int(np.sum(result.measurements.receiver == rid)) for rid in cap.site.receiver_ids},
