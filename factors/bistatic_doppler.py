@@ -3,7 +3,8 @@ r"""The bistatic-Doppler factor: one ``gtsam.CustomFactor`` per receiver and mea
 A Doppler measured by a CAF window of length ``T`` centred at ``t`` is the
 mean Doppler over the window, the chord of the bistatic path length between
 the target's positions at the window's ends
-(:func:`dtrack.backend.models.predict_doppler`):
+(:func:`dtrack.backend.models.predict_doppler`; the callbacks use its
+one-point form :func:`~dtrack.backend.models.predict_doppler_point`):
 
 .. math::
 
@@ -45,11 +46,9 @@ from functools import partial
 import gtsam
 import numpy as np
 
-from dtrack import geometry
-from dtrack.backend.models import predict_doppler
+from dtrack.backend.models import predict_doppler_point
 from factors.keys import P, V
 
-_ZERO3 = np.zeros(3)
 
 #: Robust losses understood by :func:`noise_model`.
 ROBUST_LOSSES = ("none", "huber", "cauchy")
@@ -80,6 +79,11 @@ class DopplerGeometry:
     def dim(self) -> int:
         """Size of a position (and velocity) variable: 2 or 3."""
         return 2 if self.altitude_m is not None else 3
+
+    def __post_init__(self):
+        # plain tuples for the scalar model in the callbacks
+        object.__setattr__(self, "illuminator_tuple", tuple(float(v) for v in self.illuminator_m))
+        object.__setattr__(self, "receiver_tuple", tuple(float(v) for v in self.receiver_m))
 
 
 def guarded_jacobian(jacobian, rows: int, cols: int) -> np.ndarray:
@@ -176,27 +180,28 @@ def doppler_error(measured_hz: float, geom: DopplerGeometry, start_offset_s: flo
     def lifted(role):
         i = layout.slot[role]
         if i < 0:
-            return _ZERO3
+            return (0.0, 0.0, 0.0)
         x = vals[i]
         if d == 2:
             # positions (roles 0, 2) at the known altitude, velocities (1, 3) level
-            # (geometry.lift_planar / lift_planar_velocity, written out: this runs
-            # in every GTSAM callback)
-            return np.array([x[0], x[1], geom.altitude_m if role in (0, 2) else 0.0])
-        return x
+            # (geometry.lift_planar / lift_planar_velocity for one point)
+            return (float(x[0]), float(x[1]), geom.altitude_m if role in (0, 2) else 0.0)
+        return (float(x[0]), float(x[1]), float(x[2]))
 
     p_a, v_a, p_b, v_b = lifted(0), lifted(1), lifted(2), lifted(3)
     if geom.window_s == 0:
         p_b, v_b = p_a, v_a
-    h, terms = predict_doppler(p_a, v_a, p_b, v_b, start_offset_s, end_offset_s,
-                               geom.illuminator_m, geom.receiver_m, geom.wavelength_m, geom.window_s)
-    jac = [None] * len(layout.keys)
+    h, terms = predict_doppler_point(p_a, v_a, p_b, v_b, start_offset_s, end_offset_s,
+                                     geom.illuminator_tuple, geom.receiver_tuple,
+                                     geom.wavelength_m, geom.window_s)
+    jac = [[0.0] * d for _ in layout.keys]
     for role, term in enumerate(terms):
         i = layout.slot[role]
         if i >= 0:
-            t = term[:d]
-            jac[i] = t if jac[i] is None else jac[i] + t
-    return np.array([float(h) - measured_hz]), [j.reshape(1, d) for j in jac]
+            acc = jac[i]
+            for c in range(d):
+                acc[c] += term[c]
+    return np.array([h - measured_hz]), [np.array([j]) for j in jac]
 
 
 def _error_function(measured_hz, geom, start_offset_s, end_offset_s, layout, this, values, H):

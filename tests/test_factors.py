@@ -160,3 +160,20 @@ def test_factor_rejects_wrong_variable_size_without_crashing():
     vals = _values({P(0): np.array([1.0, 2.0, 3.0]), P(10): np.array([1.5, 2.5, 3.0])})
     with pytest.raises(Exception):
         f.linearize(vals)
+
+
+@pytest.mark.parametrize("window_s", [0.0, 0.5])
+def test_point_model_equals_vectorised_model(window_s):
+    """The callbacks' scalar form of the model is predict_doppler, number for number."""
+    from dtrack.backend.models import predict_doppler_point
+    rng = np.random.default_rng(5)
+    for p in _awkward_positions(rng, 3):
+        pa, va = p, rng.normal(0, 3, 3)
+        pb, vb = p + 0.5 * va, va + rng.normal(0, 0.2, 3)
+        da, db = rng.uniform(-0.02, 0.02, 2)
+        h, terms = predict_doppler(pa, va, pb, vb, da, db, TX, RX, LAM, window_s)
+        h1, terms1 = predict_doppler_point(tuple(pa), tuple(va), tuple(pb), tuple(vb), da, db,
+                                           tuple(TX), tuple(RX), LAM, window_s)
+        assert h1 == pytest.approx(float(h), rel=1e-12, abs=1e-12)
+        for t, t1 in zip(terms, terms1):
+            np.testing.assert_allclose(t1, t, rtol=1e-11, atol=1e-12)
