@@ -279,8 +279,11 @@ def section_latency(args, out):
     short = DopplerMeasurements(meas.t_s[meas.t_s <= cfg.startup_s + args.baseline_s],
                                 meas.receiver[meas.t_s <= cfg.startup_s + args.baseline_s],
                                 meas.doppler_hz[meas.t_s <= cfg.startup_s + args.baseline_s])
-    lat_fl, _ = _run_fixed_lag(site, short, cfg)
-    lat_full = _run_full_isam2(site, short, cfg, steps=len(lat_fl))
+    # both without start-up hypothesis re-checks: this compares the smoothers
+    import dataclasses
+    plain = dataclasses.replace(cfg, recheck_s=1e9)
+    lat_fl, _ = _run_fixed_lag(site, short, plain)
+    lat_full = _run_full_isam2(site, short, plain, steps=len(lat_fl))
     res["baseline"] = {"steps": int(len(lat_full)),
                        "full_isam2_p99_ms": float(np.percentile(lat_full, 99)),
                        "fixed_lag_p99_ms": float(np.percentile(lat_fl, 99)),
@@ -338,8 +341,8 @@ def main(argv=None):
     p.add_argument("--seeds-3d", type=int, default=20, help="seeds per flight, 3-D (default 20)")
     p.add_argument("--noise-seeds", type=int, default=10, help="seeds per flight, noise (default 10)")
     p.add_argument("--long-s", type=float, default=600.5, help="latency flight (default 600.5 s: 12 000 steps)")
-    p.add_argument("--baseline-s", type=float, default=20.0,
-                   help="seconds after start-up for the full-iSAM2 baseline (default 20)")
+    p.add_argument("--baseline-s", type=float, default=40.0,
+                   help="seconds after start-up for the full-iSAM2 baseline (default 40)")
     p.add_argument("--batch-steps", type=int, default=1600, help="batch timing states (default 1600)")
     p.add_argument("--gtsam-lm-steps", type=int, default=400, help="GTSAM-LM baseline states (default 400)")
     p.add_argument("--json", type=Path, default=None, help="write all results here")
