@@ -21,12 +21,32 @@ from dtrack.errors import InputError  # noqa: E402
 from dtrack.pipeline import human_summary, track_case  # noqa: E402
 
 
+def _field_docs(cls) -> dict:
+    """First sentence of each attribute's entry in a NumPy-style class docstring."""
+    docs, name, lines = {}, None, []
+    for raw in (cls.__doc__ or "").splitlines():
+        line = raw.strip()
+        if raw.startswith("    ") and not raw.startswith("        ") and " : " in line:
+            if name:
+                docs[name] = " ".join(lines)
+            name, lines = line.split(" : ")[0], []
+        elif name and raw.startswith("        "):
+            lines.append(line)
+    if name:
+        docs[name] = " ".join(lines)
+    return {k: v.split(". ")[0].rstrip(".") for k, v in docs.items()}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("case", type=Path, help="case folder (site.json, dopplers.csv[, truth.csv])")
     p.add_argument("--out", type=Path, required=True, help="output folder")
     p.add_argument("--config", type=Path, default=None, help="TOML file with a [backend] table")
-    add_dataclass_flags(p, BackendConfig, "back end (see docs/backend.md)")
+    group = add_dataclass_flags(p, BackendConfig, "back end (see docs/backend.md)")
+    docs = _field_docs(BackendConfig)
+    for action in group._group_actions:
+        if action.dest in docs:
+            action.help = f"{docs[action.dest]} {action.help}".replace("%", "%%")
     return p
 
 
