@@ -99,3 +99,11 @@ def test_script_bad_input_is_one_line(tmp_path):
     proc = subprocess.run([sys.executable, str(ROOT / "scripts" / "evaluate.py"), str(tmp_path),
                            "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "site.json" in proc.stderr
+
+
+def test_seed_method_row_on_3d_site_says_why(tmp_path):
+    (res,) = run_suite([CaseSpec("L", "3d", 1)], tmp_path, SuiteOptions(methods=("seed",)), n_workers=0)
+    (row,) = res["rows"]
+    assert row["p90_m"] == "" and "2-D only" in row["note"]
+    assert res["bound_cov"].shape[1:] == (3, 3)
+    assert aggregate([res]) == {}

@@ -216,46 +216,54 @@ def run_case(case, out_root, options: SuiteOptions = SuiteOptions()) -> dict:
         t_start = float(measurements.t_s.min())
         for method in options.methods:
             run_dir = out_root / "runs" / name / method
-            if method == "dtrack":
-                from dtrack.pipeline import track_case
-
-                t0 = time.perf_counter()
-                summary = track_case(case_dir, run_dir, cfg)
-                run_s = time.perf_counter() - t0
-                track = read_track(run_dir / "track.csv")
-                init_ok = bool(summary["initialiser"]["test"]["passed"])
-                row, err, ne, t = _score(track, truth, bound, dim=dim, run_s=run_s,
-                                         trustworthy=bool(summary["trustworthy"]), init_ok=init_ok,
-                                         case=name, method=method)
-                if cfg.mode == "online" and (run_dir / "track_online.csv").exists():
-                    otrack = read_track(run_dir / "track_online.csv")
-                    ot, oerr = position_errors_m(otrack, truth)
-                    after = ot >= t_start + cfg.startup_s - 1e-9
-                    if after.any():
-                        kk = np.clip(np.rint((ot[after] - bound.t_s[0]) / bound.step_s).astype(int), 0,
-                                     len(bound.t_s) - 1)
-                        cp90 = float(error_quantile_m(oerr[after], 0.9))
-                        fb90 = float(bound_error_quantile_m(bound.filtering_cov_m2[kk], 0.9))
-                        row.update(causal_p90_m=cp90, filtering_bound_p90_m=fb90, ratio_causal_p90=cp90 / fb90)
-            elif method == "seed":
-                if not site.is_planar:
-                    row = {c: "" for c in COLUMNS}
-                    row.update(case=name, method=method, dim=dim,
-                               note="the seed's method is 2-D only")
-                    result["rows"].append(row)
-                    continue
-                res = seed_method(site, measurements, replace(options.seed_config, noise_hz=cfg.noise_hz))
-                run_dir.mkdir(parents=True, exist_ok=True)
-                write_track(run_dir / "track.csv", res.track)
-                (run_dir / "summary.json").write_text(json.dumps(
-                    {"cost": res.cost, "dof": res.dof, "n_starts": res.n_starts, "wall_s": res.wall_s,
-                     "iterations": res.iterations}, indent=2) + "\n")
-                ok = bool(2 * res.cost <= chi2.ppf(cfg.chi2_confidence, max(res.dof, 1)))
-                row, err, ne, t = _score(res.track, truth, bound, dim=dim, run_s=res.wall_s, trustworthy=ok,
-                                         init_ok=ok, case=name, method=method)
-                row["note"] = f"{res.n_starts} starts"
-            else:
+            if method not in METHODS:
                 raise DtrackError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+            try:
+                if method == "dtrack":
+                    from dtrack.pipeline import track_case
+
+                    t0 = time.perf_counter()
+                    summary = track_case(case_dir, run_dir, cfg)
+                    run_s = time.perf_counter() - t0
+                    track = read_track(run_dir / "track.csv")
+                    init_ok = bool(summary["initialiser"]["test"]["passed"])
+                    row, err, ne, t = _score(track, truth, bound, dim=dim, run_s=run_s,
+                                             trustworthy=bool(summary["trustworthy"]), init_ok=init_ok,
+                                             case=name, method=method)
+                    if cfg.mode == "online" and (run_dir / "track_online.csv").exists():
+                        otrack = read_track(run_dir / "track_online.csv")
+                        ot, oerr = position_errors_m(otrack, truth)
+                        after = ot >= t_start + cfg.startup_s - 1e-9
+                        if after.any():
+                            kk = np.clip(np.rint((ot[after] - bound.t_s[0]) / bound.step_s).astype(int), 0,
+                                         len(bound.t_s) - 1)
+                            cp90 = float(error_quantile_m(oerr[after], 0.9))
+                            fb90 = float(bound_error_quantile_m(bound.filtering_cov_m2[kk], 0.9))
+                            row.update(causal_p90_m=cp90, filtering_bound_p90_m=fb90, ratio_causal_p90=cp90 / fb90)
+                elif method == "seed":
+                    if not site.is_planar:
+                        row = {c: "" for c in COLUMNS}
+                        row.update(case=name, method=method, dim=dim,
+                                   note="the seed's method is 2-D only")
+                        result["rows"].append(row)
+                        continue
+                    res = seed_method(site, measurements, replace(options.seed_config, noise_hz=cfg.noise_hz))
+                    run_dir.mkdir(parents=True, exist_ok=True)
+                    write_track(run_dir / "track.csv", res.track)
+                    (run_dir / "summary.json").write_text(json.dumps(
+                        {"cost": res.cost, "dof": res.dof, "n_starts": res.n_starts, "wall_s": res.wall_s,
+                         "iterations": res.iterations}, indent=2) + "\n")
+                    ok = bool(2 * res.cost <= chi2.ppf(cfg.chi2_confidence, max(res.dof, 1)))
+                    row, err, ne, t = _score(res.track, truth, bound, dim=dim, run_s=res.wall_s, trustworthy=ok,
+                                             init_ok=ok, case=name, method=method)
+                    row["note"] = f"{res.n_starts} starts"
+            except DtrackError as exc:
+                # One method refusing a case (unobservable, bad input) must
+                # not lose the others' results: record why.
+                row = {c: "" for c in COLUMNS}
+                row.update(case=name, method=method, dim=dim, note=f"failed: {exc}")
+                result["rows"].append(row)
+                continue
             result["rows"].append(row)
             result["errors"][method] = err
             result["nees"][method] = (t - t_start, ne)
