@@ -104,3 +104,23 @@ def test_oscillator_offset_is_common_to_both_channels(clean_capture):
     prod = surv * np.conj(ref)
     phase_drift = np.angle(prod[40000:].mean() / prod[:10000].mean())
     assert abs(phase_drift) < 0.05
+
+
+def test_simulate_script_iq_level(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "cap"
+    proc = subprocess.run([sys.executable, str(root / "scripts" / "simulate.py"), "--level", "iq", "--flight", "U",
+                           "--seed", "3", "--out", str(out), "--sample-rate-hz", "40000", "--duration-s", "1",
+                           "--datatype", "cf32_le", "--mover", "person", "--no-progress"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    info = json.loads(proc.stdout)
+    assert info["sample_rate_hz"] == 40000 and info["duration_s"] == 1.0
+    cap = read_capture(out)
+    assert all(r.datatype == "cf32_le" for r in cap.recordings)
+    bad = subprocess.run([sys.executable, str(root / "scripts" / "simulate.py"), "--level", "iq", "--out",
+                          str(tmp_path / "bad"), "--sample-rate-hz", "1001"], capture_output=True, text=True)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "sample_rate_hz" in bad.stderr
