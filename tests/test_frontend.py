@@ -235,3 +235,17 @@ def test_smallest_of_cfar_sees_a_weak_echo_beside_a_strong_one():
     so, _ = ca_cfar(p, 12.0, C, G, mode="so")
     assert ca[2000] and so[2000]
     assert not ca[2020] and so[2020]
+
+
+def test_delay_search_and_doppler_columns_run_on_a_capture(small_capture):
+    rec = read_capture(small_capture).recordings[0]
+    plain = ReceiverFrontend(rec, FrontendConfig())
+    searched = ReceiverFrontend(rec, FrontendConfig(delay_search_samples=2, doppler_columns=1))
+    for k in range(plain.k_first, plain.k_first + 3):
+        a, b = plain.process(k), searched.process(k)
+    p0, _ = plain.caf()
+    p1, _ = searched.caf()
+    # the same drone peak, found by both
+    assert abs(a.doppler_hz[0] - b.doppler_hz[0]) < 0.2
+    span = np.abs(plain.doppler) <= 150
+    assert p1[span].max() >= 0.5 * p0[span].max()
