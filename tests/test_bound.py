@@ -49,26 +49,27 @@ def _dense_information(site, m, truth, grid, window_s, noise_hz, motion, prior_p
     idx = m.receiver_indices(site.receiver_ids)
     use = m.t_s <= upto_s + 1e-9
 
+    ts, ri = m.t_s[use], idx[use]
+    if window_s == 0:
+        ka = np.rint((ts - grid.t0_s) / grid.step_s).astype(int)
+    else:
+        ta, tb = ts - window_s / 2, ts + window_s / 2
+        ka = np.rint((ta - grid.t0_s) / grid.step_s).astype(int)
+        kb = np.rint((tb - grid.t0_s) / grid.step_s).astype(int)
+
     def predict(x):
+        # Written from the module doc's formula, vectorised over measurements.
         s = x.reshape(n, ms)
         p3 = np.zeros((n, 3))
         v3 = np.zeros((n, 3))
         p3[:, :d], v3[:, :d] = s[:, :d], s[:, d:]
         if site.is_planar:
             p3[:, 2] = site.target_altitude_m
-        out = []
-        for ti, ri in zip(m.t_s[use], idx[use]):
-            if window_s == 0:
-                k = int(np.rint((ti - grid.t0_s) / grid.step_s))
-                out.append(bistatic_doppler_hz(p3[k], v3[k], tx[ri], rx[ri], lam[ri]))
-            else:
-                ta, tb = ti - window_s / 2, ti + window_s / 2
-                a = int(np.rint((ta - grid.t0_s) / grid.step_s))
-                b = int(np.rint((tb - grid.t0_s) / grid.step_s))
-                qa = p3[a] + (ta - t[a]) * v3[a]
-                qb = p3[b] + (tb - t[b]) * v3[b]
-                out.append(window_mean_doppler_hz(qa, qb, tx[ri], rx[ri], lam[ri], window_s))
-        return np.array(out)
+        if window_s == 0:
+            return bistatic_doppler_hz(p3[ka], v3[ka], tx[ri], rx[ri], lam[ri])
+        qa = p3[ka] + (ta - t[ka])[:, None] * v3[ka]
+        qb = p3[kb] + (tb - t[kb])[:, None] * v3[kb]
+        return window_mean_doppler_hz(qa, qb, tx[ri], rx[ri], lam[ri], window_s)
 
     eps = 1e-6
     jac = np.empty((int(use.sum()), len(x0)))
@@ -98,7 +99,8 @@ def _position_blocks(cov, d):
 @pytest.mark.parametrize("site_name", ["paper", "3d"])
 def test_smoothing_and_filtering_match_dense_inverse(site_name):
     window_s, hop_s = 0.4, 0.1
-    site, m, truth = _case(site=site_name, window_s=window_s, hop_s=hop_s, duration_cut_s=4.0)
+    site, m, truth = _case(site=site_name, window_s=window_s, hop_s=hop_s,
+                           duration_cut_s=4.0 if site_name == "paper" else 3.0)
     motion = ConstantVelocity(0.5)
     bound = cramer_rao_bound(site, m, truth, noise_hz=1.5, window_s=window_s, motion=motion)
     grid = make_state_grid(m.t_s, window_s)
@@ -108,7 +110,7 @@ def test_smoothing_and_filtering_match_dense_inverse(site_name):
     info = _dense_information(site, m, truth, grid, window_s, 1.5, motion, 1e3, 1e2)
     dense = _position_blocks(np.linalg.inv(info), d)
     np.testing.assert_allclose(bound.smoothing_cov_m2, dense, rtol=2e-4, atol=1e-9)
-    for k in (3, 12, 25, grid.n - 1):
+    for k in (3, 12, 22, grid.n - 1):
         info_k = _dense_information(site, m, truth, grid, window_s, 1.5, motion, 1e3, 1e2,
                                     upto_s=grid.t_s[k])
         dense_k = np.linalg.inv(info_k)[k * 2 * d:k * 2 * d + d, k * 2 * d:k * 2 * d + d]

@@ -41,7 +41,8 @@ def _strip_times(results):
 
 def test_results_do_not_depend_on_workers(tmp_path):
     specs = [CaseSpec("L", "paper", 2), CaseSpec("V", "paper", 4)]
-    options = SuiteOptions(methods=("seed",), seed_config=FAST_SEED)
+    options = SuiteOptions(methods=("seed",), seed_config=SeedConfig(grid_step_m=20.0, velocity_starts=1,
+                                                                     max_iterations=40))
     local = run_suite(specs, tmp_path / "a", options, n_workers=0)
     dask2 = run_suite(specs, tmp_path / "b", options, n_workers=2)
     assert [r["case"] for r in dask2] == [s.name for s in specs]

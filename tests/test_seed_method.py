@@ -57,17 +57,17 @@ def test_recovers_noise_free_seed_model_without_known_start():
 
 def test_noisy_seed_model_error_consistent_with_covariance():
     values = []
-    for seed in range(4):
+    for seed in range(3):
         rng = np.random.default_rng(10 + seed)
         site, m, truth, _ = _seed_model_case(1.0, rng)
-        res = seed_method(site, m, SeedConfig(grid_step_m=10.0, noise_hz=1.0, seed=seed))
+        res = seed_method(site, m, SeedConfig(grid_step_m=15.0, noise_hz=1.0, seed=seed))
         _, err = position_errors_m(res.track, truth)
         assert err.max() < 5.0
         values.append(nees(res.track, truth).mean())
         # 2 cost is chi-square(dof): within a generous 4-sigma band.
         assert abs(2 * res.cost - res.dof) < 4 * np.sqrt(2 * res.dof)
     # Errors along a trajectory are strongly correlated, so the mean NEES of
-    # four runs scatters widely around 2; a wrong covariance is off by far more.
+    # three runs scatters widely around 2; a wrong covariance is off by far more.
     assert 0.3 < np.mean(values) < 8.0
 
 

@@ -308,7 +308,7 @@ def run_suite(cases, out_root, options: SuiteOptions = SuiteOptions(), *, schedu
     cluster = None
     if scheduler is None:
         cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None)
+                               dashboard_address=":0")
         client = Client(cluster)
     else:
         client = Client(scheduler)
