@@ -47,6 +47,12 @@ def test_results_do_not_depend_on_workers(tmp_path):
     dask2 = run_suite(specs, tmp_path / "b", options, n_workers=2)
     assert [r["case"] for r in dask2] == [s.name for s in specs]
     assert _strip_times(local) == _strip_times(dask2)
+    # The same sweep on an existing cluster, by its scheduler's address.
+    from dask.distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0") as cluster:
+        remote = run_suite(specs, tmp_path / "c", options, scheduler=cluster.scheduler_address)
+    assert _strip_times(remote) == _strip_times(local)
     for a, b in zip(local, dask2):
         np.testing.assert_array_equal(a["errors"]["seed"], b["errors"]["seed"])
 
