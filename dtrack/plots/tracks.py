@@ -49,7 +49,7 @@ def plot_tracks(path, truth, tracks: dict, site=None, *, ellipse_every_s: float 
     points = []
     if truth is not None:
         ax.plot(truth.position_m[:, 0], truth.position_m[:, 1], "k-", lw=2.0, label="truth", zorder=3)
-        ax.plot(*truth.position_m[0, :2], "ko", ms=6, zorder=4)
+        ax.plot(*truth.position_m[0, :2], "ko", ms=6, zorder=4, label="start")
         points.append(truth.position_m[:, :2])
     for i, (label, track) in enumerate(tracks.items()):
         colour = COLOURS[i % len(COLOURS)]
