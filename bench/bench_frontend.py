@@ -166,6 +166,8 @@ def main(argv=None):
     p.add_argument("--mover", default="car", help="second mover of the simulation (default car)")
     p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_frontend", help="work folder")
     p.add_argument("--keep", action="store_true", help="keep the simulated captures")
+    p.add_argument("--reuse", action="store_true",
+                   help="reuse a kept capture when its sim.json matches the scenario and defaults")
     p.add_argument("--baseline-hops", type=int, default=4, help="hops timed per receiver for the baseline")
     p.add_argument("--rss", type=float, default=0.0,
                    help="also measure the peak RSS of scripts/frontend.py on a noise capture of this many "
@@ -178,10 +180,15 @@ def main(argv=None):
     for flight in ([] if args.rss_only else args.flights.split(",")):
         for seed in (int(s) for s in args.seeds.split(",")):
             cap = args.out / f"{flight}_{seed}"
-            if cap.exists():
-                shutil.rmtree(cap)
+            sim_cfg = IqSimConfig(mover=args.mover)
+            scenario = Scenario(flight, "paper", seed)
             t0 = time.perf_counter()
-            info = write_iq_capture(cap, Scenario(flight, "paper", seed), IqSimConfig(mover=args.mover))
+            if args.reuse and (cap / "sim.json").exists() and read_sim_info(cap)[1:] == (scenario, sim_cfg):
+                info = read_sim_info(cap)[0]
+            else:
+                if cap.exists():
+                    shutil.rmtree(cap)
+                info = write_iq_capture(cap, scenario, sim_cfg)
             sim_s = time.perf_counter() - t0
             t0, c0 = time.perf_counter(), time.process_time()
             result = process_capture(cap, config)

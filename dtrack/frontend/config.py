@@ -83,6 +83,9 @@ class FrontendConfig:
         Largest gate half width, Hz (however long the track coasted).
     coast_max_s : float
         A track survives this long without an associated detection, s.
+    reacquire_s : float
+        For this long after a track is lost, a new one must start within
+        ``gate_max_hz + max_doppler_rate_hz_s / 2 * dt`` of its extrapolation, s.
     confirm_hits : int
         Consecutive consistent detections that confirm a new track.
     init_gate_hz : float
@@ -125,6 +128,7 @@ class FrontendConfig:
     gate_min_hz: float = 1.5
     gate_max_hz: float = 5.0
     coast_max_s: float = 1.5
+    reacquire_s: float = 4.0
     confirm_hits: int = 4
     init_gate_hz: float = 3.0
     max_doppler_rate_hz_s: float = 40.0
@@ -140,7 +144,7 @@ class FrontendConfig:
             if not getattr(self, name) > 0:
                 raise ConfigError(where, name, f"must be positive, got {getattr(self, name)}")
         for name in ("cfar_guard_hz", "zero_doppler_exclusion_hz", "near_zero_refine_hz", "line_spacing_hz", "gate_min_hz",
-                     "coast_max_s", "fill_max_gap_s", "doppler_column_spacing_hz"):
+                     "coast_max_s", "reacquire_s", "fill_max_gap_s", "doppler_column_spacing_hz"):
             if getattr(self, name) < 0:
                 raise ConfigError(where, name, f"must not be negative, got {getattr(self, name)}")
         for name, low in (("eca_taps", 1), ("doppler_columns", 0), ("doppler_column_taps", 1),

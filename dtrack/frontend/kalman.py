@@ -22,7 +22,8 @@ all the time.  One that was seen while the track was being updated
 (``concurrent``) is a different object: it may neither be associated with the
 track nor confirmed as a new one, so a stronger mover that crosses the
 drone's Doppler, or stays while the drone hides near zero Doppler, does not
-take the track over.  Its
+take the track over.  For ``reacquire_s`` after a loss a new track must
+start near the lost one's extrapolation.  Its
 filtered state is the online output; :func:`rts_smooth` gives the batch
 (smoothed) output over each track's span.
 """
@@ -246,6 +247,16 @@ class DopplerTracker:
                 rate = tent.rate()
                 if abs(rate) <= c.max_doppler_rate_hz_s:
                     ready.append((tent, rate))
+        if self.last_lost is not None:
+            # Shortly after a loss (the drone hiding near zero Doppler, say)
+            # only a tentative near the lost track's extrapolation may take
+            # over: not a stronger mover elsewhere in the band.
+            t_l, x_l = self.last_lost
+            dt = t_s - t_l
+            if dt <= c.reacquire_s:
+                pred = x_l[0] + x_l[1] * dt
+                gate = c.gate_max_hz + c.max_doppler_rate_hz_s / 2 * dt
+                ready = [(tent, rate) for tent, rate in ready if abs(tent.f_hz[-1] - pred) <= gate]
         if not ready:
             return out
         if self.last_lost is not None and len(ready) > 1:
