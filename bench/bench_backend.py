@@ -228,6 +228,10 @@ def _run_fixed_lag(site, meas, cfg):
     return np.array(tr.emitted["latency_ms"][1:]), tr
 
 
+def _cpu(tr):
+    return np.array(tr.emitted["cpu_ms"][1:])
+
+
 def _run_full_isam2(site, meas, cfg, steps):
     """Baseline: full-history iSAM2 fed the same factors, seeded the same way."""
     pr = build_problem(site, meas, cfg)
@@ -272,8 +276,12 @@ def section_latency(args, out):
     p = np.array(tr.emitted["p"])
     ts = np.array(tr.emitted["t_s"])
     err = np.linalg.norm(p - fl.position_at(ts)[:, :2], axis=1)
+    cpu = _cpu(tr)
     res = {"steps": int(len(lat)), "p50_ms": float(np.percentile(lat, 50)),
            "p99_ms": float(np.percentile(lat, 99)), "max_ms": float(lat.max()),
+           "cpu_p50_ms": float(np.percentile(cpu, 50)), "cpu_p99_ms": float(np.percentile(cpu, 99)),
+           "cpu_max_ms": float(cpu.max()),
+           "load_average_1min": float(__import__("os").getloadavg()[0]),
            "rebuilds": len(tr.rebuilds), "causal_p90_m": float(np.percentile(err, 90))}
     # baseline on a shorter stretch (full-history iSAM2 grows with length)
     short = DopplerMeasurements(meas.t_s[meas.t_s <= cfg.startup_s + args.baseline_s],

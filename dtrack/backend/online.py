@@ -147,7 +147,7 @@ class OnlineTracker:
         self._buffer: list[MeasurementBatch] = []
         self.problem: Problem | None = None
         self._rows: list[MeasurementBatch] = []  # every batch, for the final graph
-        self.emitted = {"t_s": [], "p": [], "v": [], "cov": [], "latency_ms": []}
+        self.emitted = {"t_s": [], "p": [], "v": [], "cov": [], "latency_ms": [], "cpu_ms": []}
         self.rebuilds: list[dict] = []
         self.init: InitResult | None = None
         self._x = None           # latest estimate of every state, (n, 2d), grows
@@ -219,6 +219,7 @@ class OnlineTracker:
         # solve; its latency is the whole start-up processing
         self._emit_from_smoother(buf[-1].t_s, latency_ms=np.nan)
         self.emitted["latency_ms"][-1] = (time.perf_counter() - t_start) * 1e3
+        self.emitted["cpu_ms"].append(float("nan"))
 
     def _seed_smoother(self, problem: Problem, x, first_state: int, prior=None):
         """A fresh smoother holding ``problem``'s graph from ``first_state`` on."""
@@ -286,6 +287,7 @@ class OnlineTracker:
             self._buffer.append(batch)
             return
         t0 = time.perf_counter()
+        c0 = time.thread_time()
         self._rows.append(batch)
         self._step += 1
         try:
@@ -295,6 +297,9 @@ class OnlineTracker:
         except Exception as exc:  # noqa: BLE001 - any GTSAM failure: recover the track
             self._recover(batch, exc)
             self._emit_from_smoother(batch.t_s, (time.perf_counter() - t0) * 1e3)
+        # CPU time of this thread for the step: the latency without the time the
+        # process waited for a core (the development machine is shared)
+        self.emitted["cpu_ms"].append((time.thread_time() - c0) * 1e3)
 
     def _update(self, batch: MeasurementBatch):
         cfg, d = self.config, self.dim
