@@ -48,6 +48,12 @@ class FrontendConfig:
     near_zero_refine_hz : float
         Peaks below this |Doppler| are refined by a joint fit with a
         zero-Doppler component (cancellation biases them); 0 disables.
+    split_misfit : float
+        A peak that one echo leaves this share of its energy unexplained, but
+        two echoes explain much better (``split_gain``), is split in two
+        (``detect.split_two_echoes``: a car merging with the drone); 0 disables.
+    split_gain : float
+        ... and the two-echo misfit must be below this times the one-echo misfit.
     cfar_gamma : float
         CA-CFAR scale: detect where power > gamma * mean of training cells.
     cfar_mode : str
@@ -113,6 +119,8 @@ class FrontendConfig:
     doppler_max_hz: float = 150.0
     zero_doppler_exclusion_hz: float = 2.0
     near_zero_refine_hz: float = 8.0
+    split_misfit: float = 0.15
+    split_gain: float = 0.25
     cfar_gamma: float = 12.0
     cfar_mode: str = "so"
     cfar_half_length_hz: float = 16.0
@@ -143,7 +151,8 @@ class FrontendConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(where, name, f"must be positive, got {getattr(self, name)}")
-        for name in ("cfar_guard_hz", "zero_doppler_exclusion_hz", "near_zero_refine_hz", "line_spacing_hz", "gate_min_hz",
+        for name in ("cfar_guard_hz", "zero_doppler_exclusion_hz", "near_zero_refine_hz", "split_misfit",
+                     "split_gain", "line_spacing_hz", "gate_min_hz",
                      "coast_max_s", "reacquire_s", "fill_max_gap_s", "doppler_column_spacing_hz"):
             if getattr(self, name) < 0:
                 raise ConfigError(where, name, f"must not be negative, got {getattr(self, name)}")

@@ -193,6 +193,49 @@ def refine_near_zero(spectrum, doppler_hz, f0_hz, response, window_s, min_abs_hz
     return float(f_best), float((dc_only - c_best) / ss)
 
 
+def split_two_echoes(spectrum, doppler_hz, f0_hz, response, window_s, span_hz=4.0, n_grid=41):
+    r"""Two echoes closer than the resolution, fitted in one peak.
+
+    A car passing through the drone's Doppler merges with it into one peak
+    that sits between the two.  Fit ``a_1 H(nu - f_1) + a_2 H(nu - f_2)``
+    (``H`` the taper's spectrum) over the bins around the peak: for every pair
+    ``(f_1, f_2)`` on a grid within ``+-span_hz`` the amplitudes are linear
+    least squares (closed form), the pair is the best one.
+
+    Returns
+    -------
+    misfit_one : float
+        Unexplained share of the energy with one echo at ``f0_hz``.
+    misfit_two : float
+        Unexplained share with the best pair.
+    f_hz : ndarray, shape (2,)
+        The pair, Hz.
+    power : ndarray, shape (2,)
+        ``|a_k|^2 |H(0)|^2``: each echo's peak power (units of the CAF).
+    """
+    sel = np.abs(doppler_hz - f0_hz) <= span_hz + 2.0 / window_s
+    nu, S = doppler_hz[sel], spectrum[sel]
+    ss = np.vdot(S, S).real
+    g0 = response(nu - f0_hz)
+    one = 1.0 - abs(np.vdot(g0, S)) ** 2 / (np.vdot(g0, g0).real * ss)
+    f = np.linspace(f0_hz - span_hz, f0_hz + span_hz, n_grid)
+    R = response(nu[None, :] - f[:, None])                   # (n_f, n_bins)
+    gram = R.conj() @ R.T                                    # <R_i, R_j>
+    gs = R.conj() @ S
+    d = np.real(np.diag(gram))
+    det = d[:, None] * d[None, :] - np.abs(gram) ** 2
+    apart = (f[None, :] - f[:, None]) > 0.3                  # i < j, not the same echo
+    ok = apart & (det > 1e-9 * d[:, None] * d[None, :])
+    expl = (d[None, :] * np.abs(gs[:, None]) ** 2 + d[:, None] * np.abs(gs[None, :]) ** 2
+            - 2 * np.real(np.conj(gs[:, None]) * gram * gs[None, :])) / np.where(ok, det, 1.0)
+    expl = np.where(ok, expl, -np.inf)
+    i, j = np.unravel_index(int(np.argmax(expl)), expl.shape)
+    M = np.array([[d[i], gram[i, j]], [np.conj(gram[i, j]), d[j]]])
+    a = np.linalg.solve(M, np.array([gs[i], gs[j]]))
+    h0 = abs(response(np.array([0.0]))[0]) ** 2
+    return float(one), float(1.0 - expl[i, j] / ss), np.array([f[i], f[j]]), np.abs(a) ** 2 * h0
+
+
 def local_peaks(power, mask):
     """Indices of detected cells that are local maxima (circular)."""
     p = np.asarray(power)
@@ -267,6 +310,21 @@ def find_candidates(doppler_hz, power, config, spectrum=None, response=None):
             if power[around].max() > margin * peak_power[j]:
                 keep[j] = False
     f, pk, idx = f[keep], peak_power[keep], peaks[keep]
+    noise_pk = noise[idx]
+    if spectrum is not None and response is not None and c.split_misfit > 0 and len(f):
+        # A peak one echo explains badly but two explain well is two echoes.
+        extra_f, extra_p, extra_n = [], [], []
+        for j in np.argsort(pk)[::-1][:3]:
+            one, two, fs2, p2 = split_two_echoes(spectrum, doppler_hz, f[j], response, c.window_s)
+            if one > c.split_misfit and two < c.split_gain * one:
+                f[j], pk[j] = fs2[0], p2[0]
+                extra_f.append(fs2[1])
+                extra_p.append(p2[1])
+                extra_n.append(noise_pk[j])
+        if extra_f:
+            f = np.concatenate([f, extra_f])
+            pk = np.concatenate([pk, extra_p])
+            noise_pk = np.concatenate([noise_pk, extra_n])
     order = np.argsort(pk)[::-1]
-    snr = 10 * np.log10(pk[order] / noise[idx[order]])
+    snr = 10 * np.log10(np.maximum(pk[order], 1e-300) / noise_pk[order])
     return f[order], snr, noise
