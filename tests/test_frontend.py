@@ -249,3 +249,26 @@ def test_delay_search_and_doppler_columns_run_on_a_capture(small_capture):
     assert abs(a.doppler_hz[0] - b.doppler_hz[0]) < 0.2
     span = np.abs(plain.doppler) <= 150
     assert p1[span].max() >= 0.5 * p0[span].max()
+
+
+def test_two_merged_echoes_are_split():
+    from dtrack.frontend.detect import TaperResponse, split_two_echoes
+    rng = np.random.default_rng(9)
+    n, dt = 1000, 5e-4
+    t = np.arange(n) * dt
+    taper = np.hanning(n + 2)[1:-1]
+    resp = TaperResponse(taper, dt, 40.0)
+    nfft = 4096
+    dop = np.fft.fftshift(np.fft.fftfreq(nfft, dt))
+    noise = 0.02 * (rng.standard_normal(n) + 1j * rng.standard_normal(n))
+    one = np.exp(2j * np.pi * 10.0 * t) + noise
+    two = one + 1.5 * np.exp(2j * np.pi * 11.3 * t + 1.0j)      # a stronger echo 1.3 Hz away (< 1/T)
+    for z, expect_split in ((one, False), (two, True)):
+        spec = np.fft.fftshift(np.fft.fft(z * taper, nfft))
+        f0 = dop[np.argmax(np.abs(spec))]
+        m1, m2, f2, _ = split_two_echoes(spec, dop, f0, resp, n * dt)
+        if expect_split:
+            assert m1 > 0.15 and m2 < 0.25 * m1
+            np.testing.assert_allclose(np.sort(f2), [10.0, 11.3], atol=0.15)
+        else:
+            assert m1 < 0.05

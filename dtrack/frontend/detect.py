@@ -193,14 +193,16 @@ def refine_near_zero(spectrum, doppler_hz, f0_hz, response, window_s, min_abs_hz
     return float(f_best), float((dc_only - c_best) / ss)
 
 
-def split_two_echoes(spectrum, doppler_hz, f0_hz, response, window_s, span_hz=4.0, n_grid=41):
+def split_two_echoes(spectrum, doppler_hz, f0_hz, response, window_s, span_hz=4.0, n_grid=81, min_misfit=0.0):
     r"""Two echoes closer than the resolution, fitted in one peak.
 
     A car passing through the drone's Doppler merges with it into one peak
     that sits between the two.  Fit ``a_1 H(nu - f_1) + a_2 H(nu - f_2)``
     (``H`` the taper's spectrum) over the bins around the peak: for every pair
-    ``(f_1, f_2)`` on a grid within ``+-span_hz`` the amplitudes are linear
-    least squares (closed form), the pair is the best one.
+    ``(f_1, f_2)`` on a grid within ``+-span_hz`` (0.1 Hz steps) the
+    amplitudes are linear least squares (closed form), the pair is the best
+    one.  Skipped (returns the one-echo misfit twice) when one echo already
+    leaves at most ``min_misfit`` unexplained.
 
     Returns
     -------
@@ -218,6 +220,8 @@ def split_two_echoes(spectrum, doppler_hz, f0_hz, response, window_s, span_hz=4.
     ss = np.vdot(S, S).real
     g0 = response(nu - f0_hz)
     one = 1.0 - abs(np.vdot(g0, S)) ** 2 / (np.vdot(g0, g0).real * ss)
+    if one <= min_misfit:  # a lone echo: skip the pair search
+        return float(one), float(one), np.array([f0_hz, np.nan]), np.array([np.nan, np.nan])
     f = np.linspace(f0_hz - span_hz, f0_hz + span_hz, n_grid)
     R = response(nu[None, :] - f[:, None])                   # (n_f, n_bins)
     gram = R.conj() @ R.T                                    # <R_i, R_j>
@@ -315,7 +319,8 @@ def find_candidates(doppler_hz, power, config, spectrum=None, response=None):
         # A peak one echo explains badly but two explain well is two echoes.
         extra_f, extra_p, extra_n = [], [], []
         for j in np.argsort(pk)[::-1][:3]:
-            one, two, fs2, p2 = split_two_echoes(spectrum, doppler_hz, f[j], response, c.window_s)
+            one, two, fs2, p2 = split_two_echoes(spectrum, doppler_hz, f[j], response, c.window_s,
+                                                 min_misfit=c.split_misfit)
             if one > c.split_misfit and two < c.split_gain * one:
                 f[j], pk[j] = fs2[0], p2[0]
                 extra_f.append(fs2[1])
