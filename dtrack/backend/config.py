@@ -73,6 +73,10 @@ class BackendConfig:
         every this many seconds; the lowest cost drives the smoother.
     recheck_until_s : float
         Online: stop re-checking hypotheses this long after the start-up.
+    reinit_factor : float
+        Online: the global initialiser runs again, its minima joining the
+        hypotheses, whenever the data span reaches ``startup_s`` times a power
+        of this factor (<= 1 disables).
     max_iterations : int
         Levenberg-Marquardt iteration limit.
     chi2_confidence : float
@@ -98,6 +102,7 @@ class BackendConfig:
     hypothesis_delta: float = 15.0
     recheck_s: float = 0.25
     recheck_until_s: float = 60.0
+    reinit_factor: float = 1.5
     max_iterations: int = 50
     chi2_confidence: float = 0.999
 

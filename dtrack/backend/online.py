@@ -215,6 +215,9 @@ class OnlineTracker:
         self._active = 0
         self._t_started = float(buf[-1].t_s)
         self._last_check = self._t_started
+        self._next_reinit_s = self.config.startup_s * self.config.reinit_factor
+        self._reinit_minima = None
+        self._reinit_horizon_s = 0.0
         # the first causal estimate: the newest buffered instant, from the start-up
         # solve; its latency is the whole start-up processing
         self._emit_from_smoother(buf[-1].t_s, latency_ms=np.nan)
@@ -325,15 +328,45 @@ class OnlineTracker:
         self._n_added = max(n_old, k_new + 1)
         self._record_window()
 
+    def _maybe_reinitialise(self, t_s: float) -> bool:
+        """On a geometric schedule, add the global initialiser's minima as hypotheses.
+
+        The start-up's hypotheses come from its first seconds only, and the
+        right track is sometimes not among them.  When the data since the
+        first Doppler reaches ``startup_s * reinit_factor^j`` (j = 1, 2, ...),
+        the initialiser runs again on its full horizon and every distinct
+        minimum joins the hypotheses (continued over all data by the next
+        re-check).  The schedule is geometric, so a long flight pays for a
+        logarithmic number of these steps.
+        """
+        cfg = self.config
+        if cfg.reinit_factor <= 1:
+            return False
+        span = t_s - float(self._rows[0].t_s)
+        if span < self._next_reinit_s:
+            return False
+        while self._next_reinit_s <= span:
+            self._next_reinit_s *= cfg.reinit_factor
+        full = self._problem_of(self._rows)
+        if self._reinit_minima is None or self._reinit_horizon_s < cfg.init_horizon_s:
+            init = initialise(full)
+            self._reinit_minima = init.minima or [(init.x, init.cost)]
+            self._reinit_horizon_s = init.horizon_s
+        for xm, c in self._reinit_minima:
+            self._hyps.append({"x": xm, "cost": np.inf, "rank": np.inf})
+        return True
+
     def _maybe_recheck(self, t_s: float):
         """Re-solve the live start-up hypotheses on all data; follow the best."""
         cfg = self.config
-        if len(self._hyps) < 2 or t_s - self._last_check < cfg.recheck_s:
-            return
-        if t_s - self._t_started > cfg.recheck_until_s:
-            self._hyps = [self._hyps[self._active]]
-            self._active = 0
-            return
+        forced = self._maybe_reinitialise(t_s)
+        if not forced:
+            if len(self._hyps) < 2 or t_s - self._last_check < cfg.recheck_s:
+                return
+            if t_s - self._t_started > cfg.recheck_until_s:
+                self._hyps = [self._hyps[self._active]]
+                self._active = 0
+                return
         self._last_check = t_s
         full = self._problem_of(self._rows)
         n = full.n_states
