@@ -319,6 +319,8 @@ def find_candidates(doppler_hz, power, config, spectrum=None, response=None):
         # A peak one echo explains badly but two explain well is two echoes.
         extra_f, extra_p, extra_n = [], [], []
         for j in np.argsort(pk)[::-1][:3]:
+            if abs(f[j]) < c.near_zero_refine_hz:
+                continue  # near zero the second component is the cancellation residue (refine_near_zero)
             one, two, fs2, p2 = split_two_echoes(spectrum, doppler_hz, f[j], response, c.window_s,
                                                  min_misfit=c.split_misfit)
             if one > c.split_misfit and two < c.split_gain * one:
