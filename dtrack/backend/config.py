@@ -76,7 +76,7 @@ class BackendConfig:
     reinit_factor : float
         Online: the global initialiser runs again, its minima joining the
         hypotheses, whenever the data span reaches ``startup_s`` times a power
-        of this factor (<= 1 disables).
+        of this factor, until ``recheck_until_s`` (<= 1 disables).
     max_iterations : int
         Levenberg-Marquardt iteration limit.
     chi2_confidence : float

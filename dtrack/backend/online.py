@@ -336,14 +336,16 @@ class OnlineTracker:
         first Doppler reaches ``startup_s * reinit_factor^j`` (j = 1, 2, ...),
         the initialiser runs again on its full horizon and every distinct
         minimum joins the hypotheses (continued over all data by the next
-        re-check).  The schedule is geometric, so a long flight pays for a
-        logarithmic number of these steps.
+        re-check).  The schedule is geometric and stops with the re-checks
+        (``recheck_until_s``), so a few early steps pay for it.
         """
         cfg = self.config
         if cfg.reinit_factor <= 1:
             return False
         span = t_s - float(self._rows[0].t_s)
-        if span < self._next_reinit_s:
+        if span < self._next_reinit_s or t_s - self._t_started > cfg.recheck_until_s:
+            # (past recheck_until_s the track is settled; re-solving a long
+            # history would stall a live step for seconds)
             return False
         while self._next_reinit_s <= span:
             self._next_reinit_s *= cfg.reinit_factor
