@@ -289,7 +289,7 @@ def section_latency(args, out):
                                 meas.doppler_hz[meas.t_s <= cfg.startup_s + args.baseline_s])
     # both without start-up hypothesis re-checks: this compares the smoothers
     import dataclasses
-    plain = dataclasses.replace(cfg, recheck_s=1e9)
+    plain = dataclasses.replace(cfg, recheck_s=1e9, reinit_factor=1.0)
     lat_fl, _ = _run_fixed_lag(site, short, plain)
     lat_full = _run_full_isam2(site, short, plain, steps=len(lat_fl))
     res["baseline"] = {"steps": int(len(lat_full)),
