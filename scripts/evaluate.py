@@ -131,7 +131,8 @@ def main(argv=None):
               f"{agg['ratio_pooled_p90']:.2f}), converged {100 * agg['converged_fraction']:.0f} %, "
               f"chi2-trustworthy {100 * agg['trustworthy_fraction']:.0f} %, median run "
               f"{agg['median_run_s']:.2f} s, NEES mean {agg['nees_mean']:.2f}, avg-NEES in band "
-              f"{100 * agg['nees_avg_in_band_fraction']:.0f} % of instants")
+              + ("n/a (one run)" if agg['nees_avg_in_band_fraction'] != agg['nees_avg_in_band_fraction']
+                 else f"{100 * agg['nees_avg_in_band_fraction']:.0f} % of instants"))
     for path in make_plots(results, args.out, args.plots):
         print(f"wrote {path}")
     print(f"wrote {args.out / 'metrics.csv'} and {args.out / 'summary.json'}")
