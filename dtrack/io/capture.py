@@ -128,19 +128,25 @@ class Recording:
             end only uses ratios).
         """
         start, count = int(start), int(count)
-        buf = np.zeros((count, 2), dtype=np.complex64)
         lo, hi = max(start, 0), min(start + count, self.n_samples)
-        if hi > lo:
-            a, b = lo - start, hi - start
-            if self.datatype == "cf32_le":
-                mm = np.memmap(self.data_path, dtype="<c8", mode="r", offset=lo * 16, shape=(hi - lo, 2))
-                buf[a:b] = mm
-            else:
-                mm = np.memmap(self.data_path, dtype="<i2", mode="r", offset=lo * 8, shape=(hi - lo, 4))
-                # one contiguous int16 -> float32 pass for both channels
-                buf[a:b].view(np.float32)[:] = mm
-            del mm
-        return np.ascontiguousarray(buf[:, 0]), np.ascontiguousarray(buf[:, 1])
+        if hi <= lo:
+            return np.zeros(count, np.complex64), np.zeros(count, np.complex64)
+        # One read into a fresh array (no memmap set-up per call); ci16: one
+        # contiguous int16 -> float32 pass for both channels, then one copy
+        # per channel (strided casts straight into the outputs are 4x slower).
+        if self.datatype == "cf32_le":
+            frames = np.fromfile(self.data_path, dtype="<c8", count=2 * (hi - lo), offset=lo * 16)
+        else:
+            frames = np.fromfile(self.data_path, dtype="<i2", count=4 * (hi - lo), offset=lo * 8)
+            frames = frames.astype(np.float32).view(np.complex64)
+        frames = frames.reshape(-1, 2)
+        if lo == start and hi == start + count:
+            return np.ascontiguousarray(frames[:, 0]), np.ascontiguousarray(frames[:, 1])
+        ref = np.zeros(count, np.complex64)   # outside the recording: zeros
+        surv = np.zeros(count, np.complex64)
+        ref[lo - start:hi - start] = frames[:, 0]
+        surv[lo - start:hi - start] = frames[:, 1]
+        return ref, surv
 
     def iter_chunks(self, chunk_samples: int):
         """Yield ``(start, reference, surveillance)`` over the whole recording."""
