@@ -72,28 +72,36 @@ def section_to_dataclass(cls, table: dict, path="config", section=""):
     return cls(**values)
 
 
-def add_dataclass_flags(parser: argparse.ArgumentParser, cls, title: str | None = None):
-    """Add one ``--field-name`` flag per dataclass field (default: not given)."""
+def add_dataclass_flags(parser: argparse.ArgumentParser, cls, title: str | None = None,
+                        prefix: str = ""):
+    """Add one ``--[prefix-]field-name`` flag per dataclass field (default: not given).
+
+    ``prefix`` keeps two parts' flags apart in one script (``--frontend-window-s``
+    beside the back end's ``--window-s``); pass the same prefix to :func:`resolve`.
+    """
     group = parser.add_argument_group(title or cls.__name__)
     types = _field_types(cls)
     doc_defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+    dest_prefix = prefix.replace("-", "_")
     for name, kind in types.items():
-        flag = "--" + name.replace("_", "-")
+        flag = "--" + (prefix + name).replace("_", "-")
         default = doc_defaults[name]
         if kind is bool:
-            group.add_argument(flag, dest=name, default=None, action=argparse.BooleanOptionalAction,
-                               help=f"(default {default})")
+            group.add_argument(flag, dest=dest_prefix + name, default=None,
+                               action=argparse.BooleanOptionalAction, help=f"(default {default})")
         else:
-            group.add_argument(flag, dest=name, default=None, type=kind if kind in (int, float, str) else str,
+            group.add_argument(flag, dest=dest_prefix + name, default=None,
+                               type=kind if kind in (int, float, str) else str,
                                help=f"(default {default})")
     return group
 
 
 def resolve(cls, args: argparse.Namespace, config: dict | None = None, section: str = "",
-            config_path="config"):
+            config_path="config", prefix: str = ""):
     """Dataclass from defaults, then the config file's table, then given flags."""
     table = dict((config or {}).get(section, {})) if section else dict(config or {})
     obj = section_to_dataclass(cls, table, config_path, section)
-    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls)
-             if getattr(args, f.name, None) is not None}
+    dest_prefix = prefix.replace("-", "_")
+    given = {f.name: getattr(args, dest_prefix + f.name) for f in dataclasses.fields(cls)
+             if getattr(args, dest_prefix + f.name, None) is not None}
     return dataclasses.replace(obj, **given)

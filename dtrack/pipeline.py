@@ -1,8 +1,10 @@
 """Case folder in, track out: the tracker's pipeline (``scripts/track.py``).
 
-``track_case`` reads ``site.json`` and ``dopplers.csv`` (and ``truth.csv``
-when present), runs the back end online (causal fixed-lag smoother, then the
-whole smoothed track) or in batch, and writes
+``track_case`` reads ``site.json`` and either the SigMF recordings of a
+capture (through the front end: ``OUT/dopplers.csv`` and one spectrogram PNG
+per receiver) or ``dopplers.csv`` (and ``truth.csv`` when present), runs the
+back end online (causal fixed-lag smoother, then the whole smoothed track) or
+in batch, and writes
 
 - ``OUT/track.csv``: the final smoothed estimates (the format doc's columns);
 - ``OUT/track_online.csv`` (online mode): the causal estimates as emitted,
@@ -33,9 +35,11 @@ from dtrack.backend.graph import build_problem, check_observable
 from dtrack.backend.initialiser import (chi_square_test, extend_by_dead_reckoning, initialise,
                                        region_penalty)
 from dtrack.backend.online import batches_from_measurements, track_online
+from dtrack.errors import InputError
 from dtrack.io.atomic import write_text_atomic
 from dtrack.io.site import read_site
-from dtrack.io.tables import DopplerMeasurements, Track, read_dopplers, read_truth, write_track
+from dtrack.io.tables import (DopplerMeasurements, Track, read_dopplers, read_truth, write_dopplers,
+                                 write_track)
 
 
 def _track_from_states(problem, x, cov) -> Track:
@@ -148,15 +152,21 @@ def _truth_metrics(result, site, measurements, truth, config) -> dict:
     out["nees_mean"] = float(np.mean(ne))
     out["nees_in_band_fraction"] = float(np.mean((ne >= lo) & (ne <= hi)))
     out["nees_band_95"] = [lo, hi]
-    # the bound on the same grid, noise and motion the tracker used
+    # the bound on the same grid, noise model and motion the tracker used
+    # (the per-Doppler sigma of its factors: inflated by the overlap under
+    # noise_model = overlap)
     sigma = float(problem.sigma_hz[0])
-    bound = cramer_rao_bound(site, measurements, truth, noise_hz=config.noise_hz,
+    bound = cramer_rao_bound(site, measurements, truth, noise_hz=sigma,
                              window_s=config.window_s, motion=problem.motion,
                              step_s=problem.grid.step_s, filtering=result["online"] is not None)
     b90 = bound_error_quantile_m(bound.smoothing_cov_m2, 0.9)
     out["bound_p90_m"] = b90
     out["ratio_p90_to_bound"] = out["p90_m"] / b90
     out["tracker_sigma_hz"] = sigma
+    out["bound_noise_model"] = config.noise_model
+    if truth.dim == 3 or site.is_planar:
+        out["doppler"] = _measured_doppler_noise(site, measurements, truth, config, problem,
+                                                 out["p90_m"], bound_error_quantile_m, cramer_rao_bound)
     online = result["online"]
     if online is not None:
         otrack = Track(online.t_s, online.position_m, online.velocity_mps, online.covariance_m2)
@@ -169,6 +179,52 @@ def _truth_metrics(result, site, measurements, truth, config) -> dict:
                          "causal_p90_m": op90, "filtering_bound_p90_m": fb90,
                          "ratio_p90_to_filtering_bound": op90 / fb90,
                          "after_s": config.startup_s}
+    return out
+
+
+def _measured_doppler_noise(site, measurements, truth, config, problem, p90_m, quantile, crb) -> dict:
+    """The Dopplers' error against the truth's window means, and the bound at that noise.
+
+    The truth path is a cubic spline through truth.csv; each Doppler is
+    compared with the chord of the true path length over its window.
+    ``bound_p90_*`` are the bound's p90 with the measured RMSE as the noise,
+    treated as independent per Doppler (``iid``) and with the overlap's
+    effective variance (``overlap``), which is the honest one for smoothed or
+    overlapping-window Dopplers.
+    """
+    from scipy.interpolate import CubicSpline
+
+    from dtrack.backend.noise import overlap_factor
+    from dtrack.geometry import lift_planar, window_mean_doppler_hz
+    spline = CubicSpline(truth.t_s, truth.position_m, axis=0)
+    t = measurements.t_s
+    half = config.window_s / 2
+    if t.size == 0 or t.min() - half < truth.t_s[0] - 1e-6 or t.max() + half > truth.t_s[-1] + 1e-6:
+        return {"note": "truth.csv does not cover every window: Doppler noise not measured"}
+
+    def at(tt):
+        p = spline(tt)
+        return p if p.shape[-1] == 3 else lift_planar(p, site.target_altitude_m)
+    rx, tx, lam = site.receiver_arrays()
+    i = measurements.receiver_indices(site.receiver_ids)
+    if config.window_s > 0:
+        f_true = window_mean_doppler_hz(at(t - half), at(t + half), tx[i], rx[i], lam[i], config.window_s)
+    else:
+        from dtrack.geometry import bistatic_doppler_hz
+        v = spline(t, 1)
+        v = v if v.shape[-1] == 3 else np.column_stack([v, np.zeros(len(v))])
+        f_true = bistatic_doppler_hz(at(t), v, tx[i], rx[i], lam[i])
+    err = measurements.doppler_hz - f_true
+    rmse = float(np.sqrt(np.mean(err ** 2)))
+    out = {"rmse_hz": rmse, "bias_hz": float(np.mean(err)),
+           "p95_abs_hz": float(np.percentile(np.abs(err), 95))}
+    n = overlap_factor(config.window_s, problem.grid.step_s)
+    for name, sigma in (("iid", rmse), ("overlap", rmse * np.sqrt(n))):
+        b = crb(site, measurements, truth, noise_hz=sigma, window_s=config.window_s,
+                motion=problem.motion, step_s=problem.grid.step_s, filtering=False)
+        b90 = quantile(b.smoothing_cov_m2, 0.9)
+        out[f"bound_p90_{name}_m"] = b90
+        out[f"ratio_p90_to_bound_{name}"] = p90_m / b90
     return out
 
 
@@ -188,33 +244,160 @@ def write_geojson(path, site, track: Track, protected=()):
     write_text_atomic(path, json.dumps(doc) + "\n", protected)
 
 
+def capture_recordings(case_dir, site) -> list[Path]:
+    """The SigMF metadata files of a capture folder that exist (empty: no capture)."""
+    case = Path(case_dir)
+    return [case / f"{r.recording}.sigmf-meta" for r in site.receivers
+            if (case / f"{r.recording}.sigmf-meta").exists()]
+
+
+def _concat_rows(rows) -> DopplerMeasurements:
+    """A table from per-instant ``(t_s, receiver_ids, doppler_hz, snr_db)`` rows."""
+    rows = [r for r in rows if len(r[1])]
+    if not rows:
+        return DopplerMeasurements(np.zeros(0), np.zeros(0, dtype=str), np.zeros(0), np.zeros(0))
+    return DopplerMeasurements(np.concatenate([np.full(len(r[1]), r[0]) for r in rows]),
+                               np.concatenate([np.asarray(r[1], dtype=str) for r in rows]),
+                               np.concatenate([np.asarray(r[2], dtype=float) for r in rows]),
+                               np.concatenate([np.asarray(r[3], dtype=float) for r in rows]))
+
+
+def run_frontend_outputs(case_dir, out_dir, frontend_config, *, plots=True, progress=False,
+                         protected=()) -> tuple[DopplerMeasurements, dict]:
+    """Batch front end on a capture: ``OUT/dopplers.csv`` (smoothed) and spectrogram PNGs.
+
+    Returns
+    -------
+    measurements : DopplerMeasurements
+    info : dict
+        Counts per receiver, timing and the files written (for summary.json).
+    """
+    from dtrack.frontend import process_capture
+    t0 = time.perf_counter()
+    result = process_capture(case_dir, frontend_config, progress=progress)
+    elapsed = time.perf_counter() - t0
+    out = Path(out_dir)
+    write_dopplers(out / "dopplers.csv", result.measurements, protected)
+    written = [str(out / "dopplers.csv")]
+    if plots:
+        from dtrack.plots.spectrogram import write_spectrograms
+        written += write_spectrograms(out, case_dir, result, frontend_config.window_s, protected=protected)
+    return result.measurements, _frontend_info(result.measurements, result.instants_s, elapsed, written,
+                                               "smoothed (RTS)")
+
+
+def _frontend_info(measurements, instants_s, elapsed_s, written, kind) -> dict:
+    duration = float(instants_s[-1] - instants_s[0]) + 0.05 if len(instants_s) else 0.0
+    return {"dopplers": int(len(measurements)), "instants": int(len(instants_s)), "kind": kind,
+            "per_receiver": {str(r): int(n) for r, n in zip(*np.unique(measurements.receiver,
+                                                                       return_counts=True))},
+            "elapsed_s": elapsed_s,
+            "real_time_factor": duration / elapsed_s if elapsed_s > 0 else None,
+            "written": written}
+
+
 def track_case(case_dir, out_dir, config: BackendConfig = BackendConfig(), *,
-               quiet: bool = True) -> dict:
-    """Track a case folder and write its outputs (module doc).
+               frontend_config=None, source: str = "auto", dopplers_only: bool = False,
+               plots: bool = True, progress: bool = False, quiet: bool = True) -> dict:
+    """Track a case folder or a capture and write its outputs (module doc).
+
+    Parameters
+    ----------
+    case_dir : path-like
+        Folder holding site.json and either the SigMF recordings of every
+        receiver (a capture) or dopplers.csv.
+    out_dir : path-like
+    config : BackendConfig
+    frontend_config : FrontendConfig, optional
+        Front-end parameters for a capture (defaults when omitted).  The back
+        end's ``window_s`` is set to the front end's (it models what was
+        measured) and its noise to ``capture_noise_hz`` / ``capture_noise_model``.
+    source : {"auto", "capture", "dopplers"}
+        ``auto`` runs the front end when the folder holds recordings and reads
+        dopplers.csv otherwise.
+    dopplers_only : bool
+        Stop after the front end (OUT/dopplers.csv and the spectrograms).
+    plots : bool
+        Write the spectrogram PNGs of a capture.
+    progress : bool
+        Progress bar on stderr while the front end runs.
 
     Returns
     -------
     dict
         The summary written to ``summary.json``.
     """
+    import dataclasses
+
     case = Path(case_dir)
     out = Path(out_dir)
     site = read_site(case / "site.json")
     dop_path = case / "dopplers.csv"
-    measurements = read_dopplers(dop_path, site.receiver_ids)
     truth_path = case / "truth.csv"
     truth = read_truth(truth_path) if truth_path.exists() else None
     protected = [case / "site.json", dop_path, truth_path]
     protected += [p for p in case.iterdir()] if case.is_dir() else []
-    result = track_measurements(site, measurements, config)
+    if source not in ("auto", "capture", "dopplers"):
+        raise ValueError(f"unknown source {source!r}")
+    use_capture = source == "capture" or (source == "auto" and bool(capture_recordings(case, site)))
+    if dopplers_only and not use_capture:
+        raise InputError(case, "(folder)", "--dopplers-only needs a capture (SigMF recordings), "
+                         "none found")
+    frontend_info = None
+    out.mkdir(parents=True, exist_ok=True)
+    if use_capture:
+        from dtrack.frontend import FrontendConfig, stream_capture
+        from dtrack.io.capture import read_capture
+        fe = frontend_config or FrontendConfig()
+        read_capture(case)  # every check of the capture before any work
+        config = dataclasses.replace(config, window_s=fe.window_s, noise_hz=config.capture_noise_hz,
+                                     noise_model=config.capture_noise_model)
+        if config.mode == "online" and not dopplers_only:
+            # hop by hop: the back end consumes each instant as the front end measures it
+            from dtrack.backend.online import MeasurementBatch
+            rows = []
+            t_fe = [0.0]
+
+            def batches():
+                stream = stream_capture(case, fe, progress=progress)
+                while True:
+                    t0 = time.perf_counter()
+                    try:
+                        row = next(stream)
+                    except StopIteration:
+                        return
+                    finally:
+                        t_fe[0] += time.perf_counter() - t0
+                    rows.append(row)
+                    if len(row[1]):
+                        yield MeasurementBatch(float(row[0]), list(row[1]), np.asarray(row[2]),
+                                               np.asarray(row[3]))
+            result = track_measurements(site, batches(), config)
+            measurements = _concat_rows(rows)
+            write_dopplers(out / "dopplers.csv", measurements, protected)
+            frontend_info = _frontend_info(measurements, np.array([r[0] for r in rows]), t_fe[0],
+                                           [str(out / "dopplers.csv")], "causal (Kalman filter)")
+        else:
+            measurements, frontend_info = run_frontend_outputs(case, out, fe, plots=plots,
+                                                               progress=progress, protected=protected)
+            if dopplers_only:
+                summary = {"mode": "dopplers-only", "case": str(case), "frontend": frontend_info,
+                           "frontend_config": dataclasses.asdict(fe)}
+                write_text_atomic(out / "summary.json",
+                                  json.dumps(summary, indent=2, default=_json_default) + "\n", protected)
+                return summary
+            result = track_measurements(site, measurements, config)
+    else:
+        measurements = read_dopplers(dop_path, site.receiver_ids)
+        result = track_measurements(site, measurements, config)
     problem = result["problem"]
     result["track"] = _track_from_states(problem, result["solution"].x, result["covariance"])
-    out.mkdir(parents=True, exist_ok=True)
     write_track(out / "track.csv", result["track"], protected)
     online = result["online"]
     summary = {
         "mode": config.mode,
         "case": str(case),
+        "input": "capture" if use_capture else "dopplers.csv",
         "dimension": problem.dim,
         "states": problem.n_states,
         "measurements": problem.n_measurements,
@@ -228,6 +411,9 @@ def track_case(case_dir, out_dir, config: BackendConfig = BackendConfig(), *,
         "iterations": result["solution"].iterations,
         "rejected_outliers": result["rejected"],
     }
+    if frontend_info is not None:
+        summary["frontend"] = frontend_info
+        summary["frontend_config"] = dataclasses.asdict(fe)
     if online is not None:
         otrack = Track(online.t_s, online.position_m, online.velocity_mps, online.covariance_m2,
                        {"latency_ms": online.latency_ms})
@@ -261,11 +447,21 @@ def _json_default(o):
 
 def human_summary(summary: dict) -> str:
     """A few lines for stdout."""
+    if summary["mode"] == "dopplers-only":
+        fe = summary["frontend"]
+        return (f"front end: {fe['dopplers']} Dopplers over {fe['instants']} instants "
+                f"({', '.join(f'{k} {v}' for k, v in fe['per_receiver'].items())}), "
+                f"{fe['elapsed_s']:.1f} s")
     lines = [f"mode {summary['mode']}, {summary['dimension']}-D, {summary['states']} states, "
              f"{summary['measurements']} Dopplers, {summary['timings_s']['total']:.2f} s",
              f"final cost {summary['final_cost']:.1f}: chi-square "
              f"{summary['final_test']['statistic']:.0f} vs {summary['final_test']['threshold']:.0f} "
              f"-> {'trustworthy' if summary['trustworthy'] else 'NOT trustworthy'}"]
+    if "frontend" in summary:
+        fe = summary["frontend"]
+        rt = fe["real_time_factor"]
+        lines.insert(0, f"front end: {fe['dopplers']} {fe['kind']} Dopplers over {fe['instants']} instants, "
+                        f"{fe['elapsed_s']:.1f} s ({rt:.1f}x real time)" if rt else "front end: no instants")
     if "online" in summary:
         o = summary["online"]
         lines.append(f"online: start-up {o['startup_s']:.2f} s, {o['steps']} causal steps, latency "

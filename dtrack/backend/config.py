@@ -31,6 +31,14 @@ class BackendConfig:
         ``noise_hz``.  ``overlap``: windows overlapping ``window_s / hop``
         times share their noise, so each Doppler counts as that fraction of an
         independent one (variance inflated by the overlap; see docs/backend.md).
+    capture_noise_hz : float
+        ``noise_hz`` used instead when the Dopplers come from dtrack's own
+        front end (a capture): its smoothed Dopplers' RMSE at the IQ
+        simulator's defaults is 0.15-0.37 Hz (bench/bench_frontend.py).
+    capture_noise_model : str
+        ``noise_model`` used instead for a capture: ``overlap``, since the
+        front end's windows overlap and its Kalman smoothing correlates the
+        errors further.
     accel_psd_m2ps3 : float
         Motion intensity ``q``: spectral density of the white-noise
         acceleration per axis, m^2/s^3.
@@ -86,6 +94,8 @@ class BackendConfig:
     mode: str = "online"
     noise_hz: float = 1.0
     noise_model: str = "independent"
+    capture_noise_hz: float = 0.2
+    capture_noise_model: str = "overlap"
     accel_psd_m2ps3: float = 1.0
     window_s: float = 0.5
     robust: str = "huber"
@@ -114,9 +124,12 @@ class BackendConfig:
             bad("mode", f"expected one of {', '.join(MODES)}, got {self.mode!r}")
         if self.noise_model not in NOISE_MODELS:
             bad("noise_model", f"expected one of {', '.join(NOISE_MODELS)}, got {self.noise_model!r}")
+        if self.capture_noise_model not in NOISE_MODELS:
+            bad("capture_noise_model", f"expected one of {', '.join(NOISE_MODELS)}, "
+                f"got {self.capture_noise_model!r}")
         if self.robust not in ROBUST_LOSSES:
             bad("robust", f"expected one of {', '.join(ROBUST_LOSSES)}, got {self.robust!r}")
-        for name in ("noise_hz", "accel_psd_m2ps3", "robust_k", "lag_s", "init_grid_m",
+        for name in ("noise_hz", "capture_noise_hz", "accel_psd_m2ps3", "robust_k", "lag_s", "init_grid_m",
                      "init_horizon_s", "recheck_s", "relinearize_threshold", "region_wall_m"):
             if not getattr(self, name) > 0:
                 bad(name, f"expected a positive number, got {getattr(self, name)}")
