@@ -149,3 +149,16 @@ def test_every_layout_simulates(layout):
     assert np.isfinite(m.doppler_hz).all() and set(m.receiver) == set(site.receiver_ids)
     if layout == "3d":
         assert np.ptp(flight.position_m[:, 2]) > 1.0
+
+
+def test_zero_window_gives_instantaneous_doppler():
+    site, flight, rng = Scenario("L", "paper", seed=2).build()
+    m, clean, t = simulate_dopplers(site, flight, rng, DopplerSimConfig(window_s=0.0, noise_hz=0.0))
+    rx, tx, lam = site.receiver_arrays()
+    f = g.bistatic_doppler_hz(flight.position_at(t), flight.velocity_at(t), tx[1], rx[1], lam[1])
+    assert np.isfinite(clean).all()
+    np.testing.assert_allclose(clean[1], f)
+    # and the 0.5 s window differs from it by the curvature over the window
+    _, clean_w, t_w = simulate_dopplers(site, flight, rng, DopplerSimConfig(noise_hz=0.0))
+    assert not np.allclose(clean_w[1], g.bistatic_doppler_hz(flight.position_at(t_w), flight.velocity_at(t_w),
+                                                              tx[1], rx[1], lam[1]), atol=1e-3)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dtrack.geometry import window_mean_doppler_hz
+from dtrack.geometry import bistatic_doppler_hz, window_mean_doppler_hz
 from dtrack.io.site import Site, write_site
 from dtrack.io.tables import DopplerMeasurements, Truth, write_dopplers, write_truth
 from dtrack.sim.scenarios import Scenario
@@ -71,12 +71,18 @@ def measurement_times_s(duration_s: float, window_s: float, hop_s: float) -> np.
 def mean_dopplers_hz(site: Site, flight: Trajectory, t_s, window_s: float) -> np.ndarray:
     """Noise-free window-mean Doppler of every receiver at instants ``t_s``.
 
+    ``window_s = 0`` gives the instantaneous Doppler.
+
     Returns
     -------
     ndarray, shape (n_receivers, n_instants), Hz
     """
     t = np.asarray(t_s, dtype=float)
     rx, tx, lam = site.receiver_arrays()
+    if window_s == 0:
+        # the limit of a vanishing window: the instantaneous Doppler
+        return bistatic_doppler_hz(flight.position_at(t)[None], flight.velocity_at(t)[None],
+                                   tx[:, None], rx[:, None], lam[:, None])
     start = flight.position_at(t - window_s / 2)[None]
     end = flight.position_at(t + window_s / 2)[None]
     return window_mean_doppler_hz(start, end, tx[:, None], rx[:, None], lam[:, None], window_s)
