@@ -272,3 +272,21 @@ def test_two_merged_echoes_are_split():
             np.testing.assert_allclose(np.sort(f2), [10.0, 11.3], atol=0.15)
         else:
             assert m1 < 0.05
+
+
+def test_worker_processes_give_the_in_process_result(small_capture):
+    """Receivers in worker processes: the same numbers as one after the other,
+    and closing the stream early leaves no worker behind."""
+    import multiprocessing as mp
+    one = process_capture(small_capture, FrontendConfig(workers=1))
+    many = process_capture(small_capture, FrontendConfig(workers=2))
+    for a, b in ((one.measurements, many.measurements), (one.raw, many.raw), (one.filtered, many.filtered)):
+        assert np.array_equal(a.t_s, b.t_s) and np.array_equal(a.receiver, b.receiver)
+        assert np.array_equal(a.doppler_hz, b.doppler_hz) and np.array_equal(a.snr_db, b.snr_db)
+    for rid in one.spectrogram:
+        assert np.array_equal(one.spectrogram[rid].power_db, many.spectrogram[rid].power_db)
+    stream = stream_capture(small_capture, FrontendConfig(workers=2))
+    times = [next(stream)[0] for _ in range(3)]
+    assert times == sorted(times)
+    stream.close()
+    assert not mp.active_children()

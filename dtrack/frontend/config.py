@@ -103,7 +103,9 @@ class FrontendConfig:
         Missed instants inside a track are filled from the smoother when the
         gap is at most this long, s.
     workers : int
-        Threads processing receivers in parallel (BLAS pinned to 1 thread each).
+        Cores for the receivers: 1 processes them one after the other in
+        this process; more runs each receiver in a worker process (at most
+        ``2 workers`` processes; BLAS pinned to 1 thread each).
     """
 
     window_s: float = 0.5

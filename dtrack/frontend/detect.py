@@ -127,8 +127,8 @@ class TaperResponse:
         self.span = span_hz
 
     def __call__(self, nu):
-        nu = np.asarray(nu, dtype=float)
-        return np.interp(nu, self.nu, self.h.real) + 1j * np.interp(nu, self.nu, self.h.imag)
+        # one complex interpolation (real and imaginary parts, linearly)
+        return np.interp(np.asarray(nu, dtype=float), self.nu, self.h)
 
 
 def refine_near_zero(spectrum, doppler_hz, f0_hz, response, window_s, min_abs_hz=None):

@@ -14,16 +14,18 @@ clock (0 at the earliest ``core:datetime``): window ``k`` covers
 ``[k hop, k hop + window)`` and its measurement is stamped at the centre.  A
 receiver that starts later or ends earlier simply has no measurements there.
 
-Receivers run in a thread pool (numpy's big-array kernels release the GIL)
-with BLAS pinned to one thread (:mod:`threadpoolctl`): many tiny solves with
-multithreaded BLAS on two cores are several times slower.
+Receivers are independent until the per-instant merge, so with
+``workers > 1`` each runs in its own process (:func:`_run`; threads would
+serialise on the per-hop Python work), with BLAS pinned to one thread
+(:mod:`threadpoolctl`): many tiny solves with multithreaded BLAS on two cores
+are several times slower.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -55,6 +57,12 @@ class InstantResult:
     def snr_at(self, f_hz):
         """CAF power over the CFAR noise at Doppler ``f_hz``, dB."""
         return float(np.interp(f_hz, self.span_hz, self.snr_span_db))
+
+
+@functools.lru_cache(maxsize=8)
+def _taper_response(taper, n_blocks, block_s, span_hz):
+    """The same table for every receiver (building one takes tens of ms)."""
+    return TaperResponse(taper_window(taper, n_blocks), block_s, span_hz)
 
 
 class ReceiverFrontend:
@@ -90,7 +98,7 @@ class ReceiverFrontend:
         self.taper = taper_window(c.taper, self.W)
         self.doppler = np.fft.fftshift(np.fft.fftfreq(self.nfft, d=c.block_s))
         self.span = np.abs(self.doppler) <= c.doppler_max_hz
-        self.response = TaperResponse(self.taper, c.block_s, max(4 * c.near_zero_refine_hz, 20.0))
+        self.response = _taper_response(c.taper, self.W, c.block_s, max(4 * c.near_zero_refine_hz, 20.0))
         # First instant whose window starts inside the recording, and the last.
         self.k_first = int(math.ceil(recording.start_s / c.hop_s - 1e-9))
         self.s0 = int(round((self.k_first * c.hop_s - recording.start_s) * fs))
@@ -155,21 +163,96 @@ def _instants(frontends):
     return range(k0, k1 + 1)
 
 
+def _worker_count(config: FrontendConfig, n_receivers: int) -> int:
+    """Worker processes: none for ``workers = 1`` or one receiver; else one per
+    receiver, at most ``2 workers`` (3 receivers on 2 cores: 3 processes
+    share the cores evenly, where 2 would leave one core doing 2 of 3)."""
+    if config.workers <= 1 or n_receivers <= 1:
+        return 0
+    return min(n_receivers, 2 * config.workers)
+
+
+def _receiver_worker(frontends, indices, queue):
+    """Worker process: run receivers ``indices`` over every instant, in time
+    order, putting ``(k, [(i, InstantResult), ...])`` on ``queue`` for each
+    instant where one of them has a measurement (an exception is put as
+    ``(None, exc)``).  The queue is bounded, so a slow consumer stalls the
+    worker instead of filling memory."""
+    try:
+        with threadpool_limits(limits=1):
+            frontends = dict(zip(indices, frontends))
+            k0 = min(f.k_first for f in frontends.values())
+            k1 = max(f.k_last for f in frontends.values())
+            for k in range(k0, k1 + 1):
+                active = [i for i in indices if frontends[i].has_instant(k)]
+                if active:
+                    queue.put((k, [(i, frontends[i].process(k)) for i in active]))
+    except BaseException as exc:  # noqa: BLE001 - handed to the consumer, which re-raises it
+        queue.put((None, exc))
+
+
 def _run(capture: Capture, config: FrontendConfig, progress=False):
-    """Yield ``(k, t_s, [(receiver_index, InstantResult), ...])`` in time order."""
+    """Yield ``(k, t_s, [(receiver_index, InstantResult), ...], frontends)`` in time order.
+
+    With worker processes (:func:`_worker_count`) each receiver's
+    :class:`ReceiverFrontend` runs in its own process, ahead of the consumer
+    by at most a bounded queue of instants; the instants are merged here in
+    time order, so the output is the same as in-process and still streams
+    instant by instant.  ``frontends`` are this process's copies (for their
+    Doppler axes); with workers they do not advance.
+    """
     frontends = [ReceiverFrontend(rec, config) for rec in capture.recordings]
     ks = _instants(frontends)
     if progress:
         from tqdm import tqdm
         ks = tqdm(ks, desc="front end", unit="hop", mininterval=1.0)
-    with threadpool_limits(limits=1), ThreadPoolExecutor(max_workers=config.workers) as pool:
-        for k in ks:
-            active = [i for i, f in enumerate(frontends) if f.has_instant(k)]
-            if config.workers > 1 and len(active) > 1:
-                results = list(pool.map(lambda i: frontends[i].process(k), active))
-            else:
+    n_proc = _worker_count(config, len(frontends))
+    if n_proc == 0:
+        with threadpool_limits(limits=1):
+            for k in ks:
+                active = [i for i, f in enumerate(frontends) if f.has_instant(k)]
                 results = [frontends[i].process(k) for i in active]
-            yield k, k * config.hop_s + config.window_s / 2, list(zip(active, results)), frontends
+                yield k, k * config.hop_s + config.window_s / 2, list(zip(active, results)), frontends
+        return
+    import multiprocessing as mp
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    groups = [list(range(len(frontends)))[j::n_proc] for j in range(n_proc)]
+    queues = [ctx.Queue(maxsize=64) for _ in groups]
+    # Each worker takes over its receivers' (not yet advanced) frontends.
+    procs = [ctx.Process(target=_receiver_worker, args=([frontends[i] for i in g], g, q), daemon=True)
+             for g, q in zip(groups, queues)]
+    try:
+        for pr in procs:
+            pr.start()
+        for k in ks:
+            merged = []
+            for g, q, pr in zip(groups, queues, procs):
+                if not any(frontends[i].has_instant(k) for i in g):
+                    continue
+                while True:
+                    try:
+                        kk, part = q.get(timeout=5.0)
+                        break
+                    except Exception:  # queue.Empty: make sure the worker is alive
+                        if not pr.is_alive() and q.empty():
+                            raise RuntimeError(f"front-end worker for receivers {g} died "
+                                               f"(exit code {pr.exitcode})") from None
+                if kk is None:
+                    raise part
+                if kk != k:
+                    raise RuntimeError(f"front-end worker out of step: instant {kk}, expected {k}")
+                merged.extend(part)
+            merged.sort(key=lambda r: r[0])
+            yield k, k * config.hop_s + config.window_s / 2, merged, frontends
+    finally:
+        for pr in procs:
+            if pr.is_alive():
+                pr.terminate()
+        for pr in procs:
+            pr.join()
+        for q in queues:
+            q.close()
+            q.cancel_join_thread()
 
 
 @dataclass

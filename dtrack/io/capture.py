@@ -123,7 +123,7 @@ class Recording:
         Returns
         -------
         reference, surveillance : ndarray of complex64, shape (count,)
-            Contiguous (the front end's kernels are twice as fast on them);
+            Contiguous (the front end's kernels are 3x faster on them);
             ``ci16_le`` values are kept in integer units (no scaling: the front
             end only uses ratios).
         """
