@@ -42,6 +42,21 @@ def test_delays_are_exact_and_chunking_is_invisible():
     assert np.mean(np.abs(whole) ** 2) == pytest.approx(1.0, rel=0.05)
 
 
+@pytest.mark.parametrize("fs", [2.5e6, 1.92e6, 3.0e6])
+def test_fast_synthesis_matches_exact_evaluation(fs):
+    # The inverse-FFT synthesis against every subcarrier's exponential
+    # evaluated directly at t - delay, fractional delays and a slot-crossing
+    # delay included: equal to complex64 rounding (1e-6 of the rms, 1e-5 max).
+    src = LteLikeSource(fs, 2.4e6, seed=11)
+    assert src._dft_len is not None
+    for m0, n, delay in ((0, 4000, 0.0), (12345, 30000, 3.21e-6), (777, 5000, 1.234567e-3)):
+        fast = src.synthesize(m0, n, delay)
+        exact = src.synthesize(m0, n, delay, exact=True)
+        rms = np.sqrt(np.mean(np.abs(exact) ** 2))
+        assert np.sqrt(np.mean(np.abs(fast - exact) ** 2)) < 1e-6 * rms
+        assert np.abs(fast - exact).max() < 1e-5 * rms
+
+
 def test_lte_power_envelope_has_ambiguity_lines():
     src = LteLikeSource(250e3, 2.4e6, seed=1)
     x = src.synthesize(0, 250000, 0.0)                      # 1 s

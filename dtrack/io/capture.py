@@ -344,12 +344,15 @@ class RecordingWriter:
             frame = np.empty((len(ref), 2), dtype="<c8")
             frame[:, 0], frame[:, 1] = ref, surv
         else:
-            frame = np.empty((len(ref), 2, 2), dtype=np.float32)
-            frame[:, 0, 0], frame[:, 0, 1] = ref.real * self.scale[0], ref.imag * self.scale[0]
-            frame[:, 1, 0], frame[:, 1, 1] = surv.real * self.scale[1], surv.imag * self.scale[1]
+            # scaled, rounded and clipped in place in one float32 frame array
+            frame = np.empty((len(ref), 2), dtype=np.complex64)
+            np.multiply(ref, np.float32(self.scale[0]), out=frame[:, 0])
+            np.multiply(surv, np.float32(self.scale[1]), out=frame[:, 1])
+            frame = frame.view(np.float32)
             np.rint(frame, out=frame)
             self.clipped += int(np.count_nonzero(np.abs(frame) > 32767))
-            frame = np.clip(frame, -32768, 32767).astype("<i2")
+            np.clip(frame, -32768, 32767, out=frame)
+            frame = frame.astype("<i2")
         self._fh.write(frame.tobytes())
         self.n_samples += len(ref)
 

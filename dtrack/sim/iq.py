@@ -1,8 +1,13 @@
 r"""IQ-level simulator: captures in the shared format from a :class:`Scenario`.
 
 For each illuminator an LTE-like OFDM downlink (:class:`LteLikeSource`) is
-synthesised *exactly* at the receivers' sample instants (every subcarrier
-evaluated at ``t - delay``), so fractional delays need no interpolation filter;
+synthesised *exactly* at the receivers' sample instants (the sum of every
+subcarrier at ``t - delay``), so fractional delays need no interpolation
+filter.  The sum is computed as an inverse FFT per symbol (the samples of a
+symbol are equally spaced, and 15 kHz / fs = p/N, N = 500 at 2.5 MS/s: see
+:meth:`LteLikeSource.synthesize`), equal to the direct evaluation to
+complex64 rounding (tested); all channel arithmetic is complex64, with the
+carrier phases formed in float64 and reduced before conversion;
 for each receiver a reference channel and a surveillance channel are written
 as one 2-channel SigMF recording (:mod:`dtrack.io.capture`).
 
@@ -42,6 +47,7 @@ oscillator offsets within +-1 ppm, start times within 20 ms.
 from __future__ import annotations
 
 import json
+from fractions import Fraction
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -200,6 +206,15 @@ class LteLikeSource:
         self.data_load = float(data_load)
         self._cache = {}
         self._fixed = self._fixed_signals()
+        ratio = Fraction(SUBCARRIER_HZ / self.fs).limit_denominator(1 << 16)
+        exact_ratio = abs(float(ratio) - SUBCARRIER_HZ / self.fs) <= 1e-15 * SUBCARRIER_HZ / self.fs
+        if exact_ratio and ratio.denominator <= 8192:
+            self._dft_len = ratio.denominator
+            self._dft_bin = (ratio.numerator * self.subcarrier) % self._dft_len
+            if len(np.unique(self._dft_bin)) < self.n_sc:   # two subcarriers on one bin: not a DFT
+                self._dft_len = None
+        else:
+            self._dft_len = None
         self.gain = 1.0
         probe = self.synthesize(0, 20 * self.slot_samples, 0.0)
         self.gain = 1.0 / np.sqrt(np.mean(np.abs(probe) ** 2))
@@ -259,12 +274,20 @@ class LteLikeSource:
         off = first_slot - b0 * _SLOTS_PER_BLOCK
         return full[off:off + n_slots]
 
-    def synthesize(self, m0: int, n: int, delay_s: float) -> np.ndarray:
+    def synthesize(self, m0: int, n: int, delay_s: float, exact: bool = False) -> np.ndarray:
         """Samples ``x(m / fs - delay_s)`` for ``m`` in ``[m0, m0 + n)``.
 
         Each sample is the exact sum of its OFDM symbol's subcarriers (the
         cyclic prefix is the same sum at negative times), so any delay,
         fractional or not, is exact.  ``m0 = 0`` is the start of slot 0.
+
+        The samples of one symbol are equally spaced, ``v_0 + j/f_s``, so
+        when ``15 kHz / f_s = p/N`` with a moderate ``N`` (3/500 at
+        2.5 MS/s) the sum over subcarriers is an ``N``-point inverse FFT of
+        the symbol's values times ``exp(j 2 pi k 15 kHz v_0)``, placed at
+        bins ``p k mod N``: the same sum (to rounding) in a tenth of the
+        operations.  ``exact=True`` evaluates every exponential directly
+        (the reference, and the fallback when ``N`` is large).
 
         Returns
         -------
@@ -294,9 +317,19 @@ class LteLikeSource:
                 sel = np.flatnonzero((shift == sh) & (sym == s))
                 if sel.size == 0:
                     continue
-                basis = np.exp(np.outer(v[sel], freq)).astype(np.complex64)   # (n_g, n_sc)
                 rows = grid[sh - lo: sh - lo + n_slots, s, :]                 # (n_slots, n_sc)
-                out[:, sel] = rows @ basis.T
+                if self._dft_len is None or exact:
+                    basis = np.exp(np.outer(v[sel], freq)).astype(np.complex64)   # (n_g, n_sc)
+                    out[:, sel] = rows @ basis.T
+                else:
+                    # v[sel] = v0 + j / fs, and 15 kHz / fs = p / N: subcarrier
+                    # k at sample j turns by exp(j 2 pi (p k mod N) j / N), an
+                    # N-point inverse DFT (periodic in j: the cyclic prefix).
+                    N = self._dft_len
+                    Y = np.zeros((n_slots, N), np.complex64)
+                    Y[:, self._dft_bin] = rows * np.exp(freq * v[sel[0]]).astype(np.complex64)
+                    y = np.fft.ifft(Y, axis=1)
+                    out[:, sel] = y[:, (sel - sel[0]) % N] * np.float32(N)
         flat = out.reshape(-1)[m0 - j0 * S: m0 - j0 * S + n]
         return flat * np.complex64(self.gain)
 
@@ -338,6 +371,17 @@ def _gaussian_process(rng, n, rate_hz, sigma_hz):
 
 
 # --------------------------------------------------------------- simulation
+
+def _phasor(amplitude, phase_rad):
+    """``amplitude * exp(j phase)`` as complex64; the float64 phase is reduced
+    to [-pi, pi) first, so float32 loses nothing that matters (< 1e-6 rad)."""
+    ph = (np.remainder(phase_rad + np.pi, 2 * np.pi) - np.pi).astype(np.float32)
+    out = np.empty(ph.shape, np.complex64)
+    amp = np.asarray(amplitude, np.float32)
+    np.multiply(np.cos(ph), amp, out=out.real)
+    np.multiply(np.sin(ph), amp, out=out.imag)
+    return out
+
 
 def _db(x):
     return 10.0 ** (x / 20.0)
@@ -454,31 +498,35 @@ def write_iq_capture(out_dir, scenario: Scenario, config: IqSimConfig = IqSimCon
             src = sources[rx.illuminator]
             xd = src.synthesize(g0 - kmax, n + kmax, tau_direct[i])
             direct = xd[kmax:]
-            ref = a_ref * direct
-            surv = (a_leak * leak_phase[i]) * direct
+            # complex64 throughout (numpy complex128 scalars would upcast
+            # every product); phases are formed in float64 and reduced.
+            surv = np.complex64(a_leak * leak_phase[i]) * direct
             for d, a in zip(*clutter[i]):
-                surv = surv + a * xd[kmax - d: kmax - d + n]
+                surv += np.complex64(a) * xd[kmax - d: kmax - d + n]
             if fluct_on:
                 proc, d = fluct[i]
-                g = np.interp(t * fluct_rate, np.arange(n_fl), proc.real) + 1j * np.interp(
-                    t * fluct_rate, np.arange(n_fl), proc.imag)
-                surv = surv + (a_fl * g).astype(np.complex64) * xd[kmax - d: kmax - d + n]
+                g = np.interp(t * fluct_rate, np.arange(n_fl), proc)      # complex, linear in re and im
+                surv += (a_fl * g).astype(np.complex64) * xd[kmax - d: kmax - d + n]
             # Drone echo: exact carrier phase per sample, envelope delay per chunk.
             r_t = np.interp(t, t_grid, r_echo[i])
             amp = np.interp(t, t_grid, a_echo[i])
             echo = src.synthesize(g0, n, float(r_t.mean() / C_MPS))
-            surv = surv + (amp * np.exp(-2j * np.pi * r_t / lam[i])).astype(np.complex64) * echo
+            surv += _phasor(amp, -2 * np.pi / lam[i] * r_t) * echo
             if c.mover != "none":
                 amp_m = np.interp(t, t_grid, a_mover[i])
                 if amp_m.max() > 0:
                     r_m = np.interp(t, t_grid, r_mover[i])
                     mv = src.synthesize(g0, n, float(r_m.mean() / C_MPS))
-                    surv = surv + (amp_m * np.exp(-2j * np.pi * r_m / lam[i])).astype(np.complex64) * mv
-            osc = np.exp(1j * (2 * np.pi * osc_hz[i] * t + osc_phase[i])).astype(np.complex64)
+                    surv += _phasor(amp_m, -2 * np.pi / lam[i] * r_m) * mv
+            osc = _phasor(1.0, 2 * np.pi * osc_hz[i] * t + osc_phase[i])
             noise = noise_rng.standard_normal((4, n), dtype=np.float32) * np.float32(np.sqrt(0.5))
-            ref = ref * osc + (noise[0] + 1j * noise[1])
-            surv = surv * osc + (noise[2] + 1j * noise[3])
-            writers[i].write(ref.astype(np.complex64), surv.astype(np.complex64))
+            ref = (np.float32(a_ref) * osc) * direct
+            ref.real += noise[0]
+            ref.imag += noise[1]
+            surv *= osc
+            surv.real += noise[2]
+            surv.imag += noise[3]
+            writers[i].write(ref, surv)
     clipped = {}
     for i, w in enumerate(writers):
         w.close()
