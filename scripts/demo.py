@@ -1,12 +1,18 @@
 #!/usr/bin/env python3
-"""The README's first command: simulate the default case and track it.
+"""The README's first command: simulate the default capture and track it.
 
-Simulates the paper-like V flight (seed 1, sigma 1 Hz) into out/demo/case,
-tracks it online into out/demo/track and prints where the outputs are.
+Simulates the paper-like V flight (seed 1) as an IQ-level capture at the
+simulator's defaults (LTE-like downlink at 2.5 MS/s, clutter, a passing car,
+three receivers) into out/demo/capture, runs the front end and the online
+tracker on it into out/demo/track, and prints where the outputs are.
+``--level doppler`` does the same on a Doppler-level case (seconds, not a
+minute or two).  An existing capture of the same scenario is reused.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -17,16 +23,39 @@ from dtrack.backend.config import BackendConfig  # noqa: E402
 from dtrack.cli import run_cli  # noqa: E402
 from dtrack.pipeline import human_summary, track_case  # noqa: E402
 from dtrack.sim import DopplerSimConfig, Scenario, write_doppler_case  # noqa: E402
+from dtrack.sim.iq import IqSimConfig, write_iq_capture  # noqa: E402
+
+SCENARIO = Scenario("V", "paper", seed=1)
 
 
 def main(argv=None):
-    out = ROOT / "out" / "demo"
-    case = out / "case"
-    info = write_doppler_case(case, Scenario("V", "paper", seed=1), DopplerSimConfig())
-    print(f"simulated case: {case} ({info['duration_s']:.1f} s, {info['measurements']} Dopplers)")
-    summary = track_case(case, out / "track", BackendConfig(mode="online"))
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--level", choices=("iq", "doppler"), default="iq",
+                   help="iq: a SigMF capture through the front end (default); doppler: dopplers.csv")
+    p.add_argument("--out", type=Path, default=ROOT / "out" / "demo", help="demo folder (default out/demo)")
+    args = p.parse_args(argv)
+    out = args.out
+    if args.level == "doppler":
+        case = out / "case"
+        info = write_doppler_case(case, SCENARIO, DopplerSimConfig())
+        print(f"simulated Doppler-level case: {case} ({info['duration_s']:.1f} s, "
+              f"{info['measurements']} Dopplers)")
+    else:
+        case = out / "capture"
+        stamp = case / "scenario.json"
+        wanted = json.dumps({"scenario": repr(SCENARIO), "iq": repr(IqSimConfig())})
+        if not (stamp.exists() and stamp.read_text() == wanted):
+            print(f"simulating the IQ capture {case} (a minute or two) ...", flush=True)
+            info = write_iq_capture(case, SCENARIO, IqSimConfig(), progress=True)
+            stamp.write_text(wanted)
+            print(f"simulated capture: {case} ({info['duration_s']:.1f} s at "
+                  f"{info['sample_rate_hz'] / 1e6:.1f} MS/s, receivers {', '.join(info['receivers'])})")
+        else:
+            print(f"reusing the simulated capture {case}")
+    summary = track_case(case, out / "track", BackendConfig(mode="online"), progress=True)
     print(human_summary(summary))
-    print(f"outputs: {out / 'track'} (track.csv, track_online.csv, summary.json, track.geojson)")
+    written = sorted(q.name for q in (out / "track").iterdir())
+    print(f"outputs: {out / 'track'} ({', '.join(written)})")
 
 
 if __name__ == "__main__":
