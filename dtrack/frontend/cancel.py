@@ -167,15 +167,33 @@ def block_lag_products(reference, surveillance, n_taps, block_len, history=None)
         ``q[b, d] = sum r(n-d) conj(r(n))``, ``x[b, d] = sum s(n) conj(r(n-d))``.
     """
     n = len(reference)
-    nb = n // block_len
-    if nb * block_len != n:
-        raise ValueError("length must be a multiple of block_len")
     K = int(n_taps)
-    L = int(block_len)
     ext = np.empty(K - 1 + n, np.complex64)
     if K > 1:
         ext[:K - 1] = 0 if history is None else np.asarray(history, np.complex64)[-(K - 1):]
     ext[K - 1:] = reference
+    return block_lag_products_ext(ext, np.ascontiguousarray(surveillance, np.complex64), K, block_len)
+
+
+def block_lag_products_ext(ext, surveillance, n_taps, block_len):
+    """:func:`block_lag_products` on the reference with its history in front.
+
+    Parameters
+    ----------
+    ext : ndarray of complex64, shape (n_taps - 1 + n,), contiguous
+        The ``n_taps - 1`` reference samples before the hop, then its ``n``.
+    surveillance : ndarray of complex64, shape (n,), contiguous
+
+    Returns
+    -------
+    q, x : as :func:`block_lag_products`
+    """
+    K = int(n_taps)
+    L = int(block_len)
+    n = len(ext) - (K - 1)
+    nb = n // L
+    if nb * L != n or len(surveillance) != n:
+        raise ValueError("length must be a multiple of block_len, equal for both channels")
     r = ext[K - 1:]
     it = ext.itemsize
     # All lags of all blocks as one strided view, lags[b, d, l] = r(bL + l - d)
@@ -183,8 +201,8 @@ def block_lag_products(reference, surveillance, n_taps, block_len, history=None)
     # a fused multiply-accumulate (BLAS dotc per block), instead of a product
     # array and a separate block sum; 3-4x faster than the two-pass form.
     lags = np.lib.stride_tricks.as_strided(r, shape=(nb, K, L), strides=(L * it, -it, it), writeable=False)
-    q = np.vecdot(r.reshape(nb, 1, L), lags)                                   # sum conj(r(n)) r(n-d)
-    x = np.vecdot(lags, np.asarray(surveillance, np.complex64).reshape(nb, 1, L))  # sum conj(r(n-d)) s(n)
+    q = np.vecdot(r.reshape(nb, 1, L), lags)                     # sum conj(r(n)) r(n-d)
+    x = np.vecdot(lags, surveillance.reshape(nb, 1, L))          # sum conj(r(n-d)) s(n)
     return q.astype(np.complex128), x.astype(np.complex128)
 
 

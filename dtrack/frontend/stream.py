@@ -33,7 +33,7 @@ from threadpoolctl import threadpool_limits
 
 from dtrack.errors import CaptureError
 from dtrack.frontend.caf import block_caf, fft_length, taper_window
-from dtrack.frontend.cancel import (block_lag_products, cancelled_block_products, column_set,
+from dtrack.frontend.cancel import (block_lag_products_ext, cancelled_block_products, column_set,
                                     normal_equations_from_blocks, solve_weights)
 from dtrack.frontend.config import FrontendConfig
 from dtrack.frontend.detect import TaperResponse, find_candidates
@@ -105,6 +105,7 @@ class ReceiverFrontend:
         n_windows = (recording.n_samples - self.s0 - self.W * self.L) // (self.H * self.L) + 1
         self.k_last = self.k_first + n_windows - 1
         self.next_sample = self.s0
+        self._bufs = None
         self.q = np.zeros((0, self.K), np.complex128)
         self.x = np.zeros((0, self.K), np.complex128)
         self.history = np.zeros(max(self.K - 1, 0), np.complex64)
@@ -118,12 +119,21 @@ class ReceiverFrontend:
     def has_instant(self, k: int) -> bool:
         return self.k_first <= k <= self.k_last
 
+    def _buffers(self, n):
+        """Reused per-hop arrays: fresh megabyte arrays at every hop page-fault
+        more than the samples take to read."""
+        if self._bufs is None or len(self._bufs[1]) != n:
+            self._bufs = (np.empty(self.K - 1 + n, np.complex64), np.empty(n, np.complex64), {})
+        return self._bufs
+
     def _advance(self, n_blocks):
         n = n_blocks * self.L
-        ref, surv = self.rec.read(self.next_sample, n)
-        q, x = block_lag_products(ref, surv, self.K, self.L, self.history)
+        ext, surv, scratch = self._buffers(n)
+        ext[:self.K - 1] = self.history
+        self.rec.read_into(self.next_sample, ext[self.K - 1:], surv, scratch)
+        q, x = block_lag_products_ext(ext, surv, self.K, self.L)
         if self.K > 1:
-            self.history = ref[-(self.K - 1):].copy()
+            self.history = ext[-(self.K - 1):].copy()
         self.next_sample += n
         self.bounds.append(self.history.copy())
         self.q = np.concatenate([self.q, q])[-self.W:]

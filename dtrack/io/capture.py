@@ -73,6 +73,14 @@ def format_utc_datetime(whole: datetime, fraction_s: float = 0.0) -> str:
     return whole.strftime("%Y-%m-%dT%H:%M:%S") + f".{ns:09d}Z"
 
 
+def _scratch(scratch, key, n, dtype):
+    """A reusable buffer of ``n`` items from the caller's ``scratch`` dict."""
+    buf = scratch.get(key)
+    if buf is None or len(buf) != n or buf.dtype != np.dtype(dtype):
+        buf = scratch[key] = np.empty(n, dtype)
+    return buf
+
+
 @dataclass(frozen=True)
 class Recording:
     """One receiver's 2-channel SigMF recording.
@@ -127,26 +135,52 @@ class Recording:
             ``ci16_le`` values are kept in integer units (no scaling: the front
             end only uses ratios).
         """
-        start, count = int(start), int(count)
-        lo, hi = max(start, 0), min(start + count, self.n_samples)
-        if hi <= lo:
-            return np.zeros(count, np.complex64), np.zeros(count, np.complex64)
-        # One read into a fresh array (no memmap set-up per call); ci16: one
-        # contiguous int16 -> float32 pass for both channels, then one copy
-        # per channel (strided casts straight into the outputs are 4x slower).
-        if self.datatype == "cf32_le":
-            frames = np.fromfile(self.data_path, dtype="<c8", count=2 * (hi - lo), offset=lo * 16)
-        else:
-            frames = np.fromfile(self.data_path, dtype="<i2", count=4 * (hi - lo), offset=lo * 8)
-            frames = frames.astype(np.float32).view(np.complex64)
-        frames = frames.reshape(-1, 2)
-        if lo == start and hi == start + count:
-            return np.ascontiguousarray(frames[:, 0]), np.ascontiguousarray(frames[:, 1])
-        ref = np.zeros(count, np.complex64)   # outside the recording: zeros
-        surv = np.zeros(count, np.complex64)
-        ref[lo - start:hi - start] = frames[:, 0]
-        surv[lo - start:hi - start] = frames[:, 1]
+        count = int(count)
+        ref, surv = np.empty(count, np.complex64), np.empty(count, np.complex64)
+        self.read_into(start, ref, surv)
         return ref, surv
+
+    def read_into(self, start: int, reference, surveillance, scratch=None):
+        """:meth:`read` into given arrays (complex64, contiguous, equal length).
+
+        ``scratch`` is a dict the caller keeps between calls: the raw-frame
+        buffers live there.  A streaming reader that reuses its buffers
+        avoids the page faults of fresh megabyte arrays at every call, which
+        cost more than the read itself.
+        """
+        start, count = int(start), len(reference)
+        if len(surveillance) != count:
+            raise ValueError("reference and surveillance must have equal lengths")
+        lo, hi = max(start, 0), min(start + count, self.n_samples)
+        a, b = (lo - start, hi - start) if hi > lo else (0, 0)
+        for out in (reference, surveillance):   # outside the recording: zeros
+            out[:a] = 0
+            out[b:] = 0
+        if hi <= lo:
+            return
+        scratch = {} if scratch is None else scratch
+        n = hi - lo
+        # One read into a reusable buffer; ci16: one contiguous int16 ->
+        # float32 pass for both channels, then one copy per channel
+        # (strided casts straight into the outputs are 2-4x slower).
+        if self.datatype == "cf32_le":
+            raw = _scratch(scratch, "cf32", 2 * n, "<c8")
+            with open(self.data_path, "rb") as fh:
+                fh.seek(lo * 16)
+                got = fh.readinto(raw)
+            frames = raw.reshape(-1, 2)
+        else:
+            raw = _scratch(scratch, "ci16", 4 * n, "<i2")
+            with open(self.data_path, "rb") as fh:
+                fh.seek(lo * 8)
+                got = fh.readinto(raw)
+            f32 = _scratch(scratch, "f32", 4 * n, np.float32)
+            np.copyto(f32, raw, casting="unsafe")
+            frames = f32.view(np.complex64).reshape(-1, 2)
+        if got != raw.nbytes:
+            raise CaptureError(self.data_path, "(file)", f"short read at sample {lo}: the file changed size?")
+        np.copyto(reference[a:b], frames[:, 0])
+        np.copyto(surveillance[a:b], frames[:, 1])
 
     def iter_chunks(self, chunk_samples: int):
         """Yield ``(start, reference, surveillance)`` over the whole recording."""
