@@ -53,9 +53,9 @@ def ca_cfar(power, gamma, half_length, guard=0, circular=True, mode="ca"):
     if circular:
         ext = np.concatenate([p[n - C - G:], p, p[:C + G]])
         cs = np.concatenate([[0.0], np.cumsum(ext)])
-        i = np.arange(n) + C + G
-        left = cs[i - G] - cs[i - G - C]
-        right = cs[i + G + 1 + C] - cs[i + G + 1]
+        # cell i sits at ext index i + C + G; slices instead of index arrays
+        left = cs[C:C + n] - cs[0:n]
+        right = cs[2 * C + 2 * G + 1:2 * C + 2 * G + 1 + n] - cs[C + 2 * G + 1:C + 2 * G + 1 + n]
         noise = (left + right) / (2 * C) if mode == "ca" else np.minimum(left, right) / C
     else:
         cs = np.concatenate([[0.0], np.cumsum(p)])
@@ -93,8 +93,9 @@ def refine_peak(power, index, step):
     """
     i = np.asarray(index)
     n = len(power)
-    lp = np.log(np.maximum(power, 1e-300))
-    a, b, c = lp[(i - 1) % n], lp[i], lp[(i + 1) % n]
+    def lp(j):  # log power only where needed
+        return np.log(np.maximum(power[j % n], 1e-300))
+    a, b, c = lp(i - 1), lp(i), lp(i + 1)
     den = a - 2 * b + c
     delta = np.where(den < 0, 0.5 * (a - c) / np.where(den < 0, den, -1.0), 0.0)
     delta = np.clip(delta, -0.5, 0.5)
@@ -243,8 +244,8 @@ def split_two_echoes(spectrum, doppler_hz, f0_hz, response, window_s, span_hz=4.
 def local_peaks(power, mask):
     """Indices of detected cells that are local maxima (circular)."""
     p = np.asarray(power)
-    left, right = np.roll(p, 1), np.roll(p, -1)
-    return np.flatnonzero(mask & (p >= left) & (p > right))
+    ext = np.concatenate([p[-1:], p, p[:1]])        # circular neighbours
+    return np.flatnonzero(mask & (p >= ext[:-2]) & (p > ext[2:]))
 
 
 def find_candidates(doppler_hz, power, config, spectrum=None, response=None):
