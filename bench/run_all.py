@@ -31,7 +31,8 @@ sys.path.insert(0, str(ROOT))
 
 #: Arguments per bench: (full, quick).  Full runs what the issues ask for.
 ARGS = {
-    "frontend": ([], []),
+    "frontend": ([], ["--flights", "V", "--duration-s", "8", "--keep", "--reuse",
+                      "--out", str(ROOT / "out" / "bench_frontend_quick")]),
     "backend": ([], ["--seeds", "5", "--robust-seeds", "3", "--seeds-3d", "3", "--noise-seeds", "2",
                      "--long-s", "60.5", "--batch-steps", "400", "--gtsam-lm-steps", "200"]),
     "evaluation": (["--seeds", "10"], ["--seeds", "1", "--seed-grid-m", "5", "--sections", "seed,bound"]),
