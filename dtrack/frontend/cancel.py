@@ -248,6 +248,13 @@ def edge_correction(history, taps, freqs_hz=None, t_s=0.0):
     D = np.where(upper, D, np.conj(D.T))
     # for equal taps both triangles were computed; make it exactly Hermitian
     D = np.triu(D) + np.triu(D, 1).conj().T
+    return edge_phase(D, freqs_hz, t_s)
+
+
+def edge_phase(D, freqs_hz, t_s):
+    """:func:`edge_correction` at time ``t_s`` from the one at 0 (or without
+    Doppler columns): ``D_ij exp(j 2 pi (f_j - f_i) t)``; a streaming caller
+    computes ``D`` once per window end and reuses it."""
     if freqs_hz is not None and np.any(freqs_hz):
         f = np.asarray(freqs_hz, dtype=float)
         D = D * np.exp(2j * np.pi * (f[None, :] - f[:, None]) * t_s)
@@ -268,7 +275,8 @@ def normal_equations_from_blocks(q, x, t_b, taps, freqs_hz, edges=None):
     edges : (history_start, t_start, history_end, t_end), optional
         The ``K - 1`` reference samples before the window's first and
         one-past-last sample, and those instants: adds :func:`edge_correction`
-        (exact ECA).
+        (exact ECA).  Instead of a history, its ``edge_correction(history,
+        taps, freqs_hz, 0.0)`` (an (m, m) array) may be given.
 
     Returns
     -------
@@ -278,7 +286,11 @@ def normal_equations_from_blocks(q, x, t_b, taps, freqs_hz, edges=None):
     A, p = _normal_equations_blocks(q, x, t_b, taps, freqs_hz)
     if edges is not None:
         h0, t0, h1, t1 = edges
-        A = A + edge_correction(h0, taps, freqs_hz, t0) - edge_correction(h1, taps, freqs_hz, t1)
+
+        def corr(h, t):
+            h = np.asarray(h)
+            return edge_phase(h, freqs_hz, t) if h.ndim == 2 else edge_correction(h, taps, freqs_hz, t)
+        A = A + corr(h0, t0) - corr(h1, t1)
     return A, p
 
 

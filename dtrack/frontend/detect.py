@@ -309,11 +309,11 @@ def find_candidates(doppler_hz, power, config, spectrum=None, response=None):
         w = max(int(round(c.line_width_hz / df)), 1)
         n = len(power)
         margin = 10 ** (c.line_sidelobe_margin_db / 10)
-        for j in np.flatnonzero(keep):
-            shifted = peaks[j] + np.round(orders * c.line_spacing_hz / df).astype(int)
-            around = (shifted[:, None] + np.arange(-w, w + 1)[None]) % n
-            if power[around].max() > margin * peak_power[j]:
-                keep[j] = False
+        js = np.flatnonzero(keep)
+        if js.size:  # all kept peaks at once: (peak, order, cell) indices
+            shifts = np.round(orders * c.line_spacing_hz / df).astype(int)
+            around = (peaks[js][:, None, None] + shifts[None, :, None] + np.arange(-w, w + 1)[None, None, :]) % n
+            keep[js[power[around].max(axis=(1, 2)) > margin * peak_power[js]]] = False
     f, pk, idx = f[keep], peak_power[keep], peaks[keep]
     noise_pk = noise[idx]
     if spectrum is not None and response is not None and c.split_misfit > 0 and len(f):

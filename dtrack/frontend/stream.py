@@ -33,7 +33,7 @@ from threadpoolctl import threadpool_limits
 
 from dtrack.errors import CaptureError
 from dtrack.frontend.caf import block_caf, fft_length, taper_window
-from dtrack.frontend.cancel import (block_lag_products_ext, cancelled_block_products, column_set,
+from dtrack.frontend.cancel import (block_lag_products_ext, cancelled_block_products, column_set, edge_correction,
                                     normal_equations_from_blocks, solve_weights)
 from dtrack.frontend.config import FrontendConfig
 from dtrack.frontend.detect import TaperResponse, find_candidates
@@ -113,11 +113,15 @@ class ReceiverFrontend:
             self.history = self.rec.read(self.s0 - (self.K - 1), self.K - 1)[0] if self.K > 1 else self.history
         # Reference samples before each hop boundary of the window: the exact
         # edge terms of the full-window normal equations (cancel.edge_correction).
-        self.bounds = deque([self.history.copy()], maxlen=self.W // self.H + 1)
+        # (Their edge matrices at t = 0, computed once per hop boundary.)
+        self.bounds = deque([self._edge(self.history)], maxlen=self.W // self.H + 1)
         self.tracker = DopplerTracker(c)
 
     def has_instant(self, k: int) -> bool:
         return self.k_first <= k <= self.k_last
+
+    def _edge(self, history):
+        return edge_correction(history, self.taps, self.freqs, 0.0)
 
     def _buffers(self, n):
         """Reused per-hop arrays: fresh megabyte arrays at every hop page-fault
@@ -135,7 +139,7 @@ class ReceiverFrontend:
         if self.K > 1:
             self.history = ext[-(self.K - 1):].copy()
         self.next_sample += n
-        self.bounds.append(self.history.copy())
+        self.bounds.append(self._edge(self.history))
         self.q = np.concatenate([self.q, q])[-self.W:]
         self.x = np.concatenate([self.x, x])[-self.W:]
 
