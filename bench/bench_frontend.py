@@ -16,6 +16,11 @@ ci16, three receivers, clutter, a passing car), run the front end, and report
   capture (target < 2 GB for 60 s, 3 receivers, 2.5 MS/s).
 
 Usage: ``python bench/bench_frontend.py --flights V,L,U --seeds 1``
+(``--duration-s 8`` for short captures; ``--workers 1`` for one process).
+
+CPU time (``frontend_cpu_s``) includes the worker processes, so
+``realtime_x_per_cpu_second`` says what one core would do, whatever else
+loads the machine.
 """
 
 from __future__ import annotations
@@ -88,6 +93,14 @@ def time_baseline(capture_dir, config, hops=4):
             total += (time.perf_counter() - t) / hops
     # one hop of each receiver per hop_s of capture, run on `workers` cores at best
     return total / config.hop_s / min(config.workers, len(cap.recordings))
+
+
+def _cpu_s():
+    """CPU seconds of this process and its finished children (the front end's
+    worker processes are joined before process_capture returns)."""
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
 def evaluate(capture_dir, result, config):
@@ -168,19 +181,23 @@ def main(argv=None):
     p.add_argument("--keep", action="store_true", help="keep the simulated captures")
     p.add_argument("--reuse", action="store_true",
                    help="reuse a kept capture when its sim.json matches the scenario and defaults")
+    p.add_argument("--duration-s", type=float, default=0.0,
+                   help="simulate only the first this many seconds of each flight (0: the whole flight)")
+    p.add_argument("--workers", type=int, default=FrontendConfig().workers,
+                   help="FrontendConfig.workers for the timed run (default %(default)s)")
     p.add_argument("--baseline-hops", type=int, default=4, help="hops timed per receiver for the baseline")
     p.add_argument("--rss", type=float, default=0.0,
                    help="also measure the peak RSS of scripts/frontend.py on a noise capture of this many "
                         "seconds (3 receivers, 2.5 MS/s, ci16; e.g. 60); 0: skip")
     p.add_argument("--rss-only", action="store_true", help="skip the flights, only the RSS measurement")
     args = p.parse_args(argv)
-    config = FrontendConfig()
+    config = FrontendConfig(workers=args.workers)
     args.out.mkdir(parents=True, exist_ok=True)
     rows = []
     for flight in ([] if args.rss_only else args.flights.split(",")):
         for seed in (int(s) for s in args.seeds.split(",")):
             cap = args.out / f"{flight}_{seed}"
-            sim_cfg = IqSimConfig(mover=args.mover)
+            sim_cfg = IqSimConfig(mover=args.mover, duration_s=args.duration_s)
             scenario = Scenario(flight, "paper", seed)
             t0 = time.perf_counter()
             if args.reuse and (cap / "sim.json").exists() and read_sim_info(cap)[1:] == (scenario, sim_cfg):
@@ -190,9 +207,9 @@ def main(argv=None):
                     shutil.rmtree(cap)
                 info = write_iq_capture(cap, scenario, sim_cfg)
             sim_s = time.perf_counter() - t0
-            t0, c0 = time.perf_counter(), time.process_time()
+            t0, c0 = time.perf_counter(), _cpu_s()
             result = process_capture(cap, config)
-            fe_s, fe_cpu = time.perf_counter() - t0, time.process_time() - c0
+            fe_s, fe_cpu = time.perf_counter() - t0, _cpu_s() - c0
             ev = evaluate(cap, result, config)
             base_load = time_baseline(cap, config, args.baseline_hops)
             fast_rt = info["duration_s"] / fe_s
