@@ -80,6 +80,30 @@ def test_cf32_and_ci16_read_alike(tmp_path):
     assert np.abs(rb - x).max() <= 0.5 * np.sqrt(2) + 1e-6 and np.abs(sb - 2 * x).max() <= 0.71
 
 
+def test_read_into_with_reused_buffers_equals_read(tmp_path):
+    # The streaming reader's path (reused scratch, spans past both ends,
+    # changing sizes) against independent values: what was written.
+    rng = np.random.default_rng(1)
+    x = np.round((rng.standard_normal(3000) + 1j * rng.standard_normal(3000)) * 300).astype(np.complex64)
+    from dtrack.io.capture import read_recording_meta
+    for dt in ("cf32_le", "ci16_le"):
+        w = RecordingWriter(tmp_path / dt, dt, 1e6, 1e9, "2026-01-01T00:00:00Z")
+        w.write(x, -3 * x)
+        w.close()
+        rec, _, _ = read_recording_meta(tmp_path / f"{dt}.sigmf-meta", tmp_path / f"{dt}.sigmf-data", 1e9)
+        scratch = {}
+        for start, count in ((-7, 500), (100, 500), (2800, 500), (0, 3000), (-10, 3020), (5000, 4)):
+            ref = np.full(count, 99 + 9j, np.complex64)
+            surv = ref.copy()
+            rec.read_into(start, ref, surv, scratch)
+            want = np.zeros(count, np.complex64)
+            lo, hi = max(start, 0), min(start + count, 3000)
+            if hi > lo:
+                want[lo - start:hi - start] = x[lo:hi]
+            np.testing.assert_array_equal(ref, want)
+            np.testing.assert_array_equal(surv, -3 * want)
+
+
 BAD_META = [
     ("datatype", lambda m: m["global"].__setitem__("core:datatype", "cf64_le"), "core:datatype"),
     ("real datatype", lambda m: m["global"].__setitem__("core:datatype", "rf32_le"), "core:datatype"),

@@ -160,27 +160,34 @@ class Recording:
             return
         scratch = {} if scratch is None else scratch
         n = hi - lo
-        # One read into a reusable buffer; ci16: one contiguous int16 ->
-        # float32 pass for both channels, then one copy per channel
-        # (strided casts straight into the outputs are 2-4x slower).
+        # One read into a reusable buffer.  ci16: each channel's (I, Q) pair
+        # is one 32-bit word, so de-interleave words first, then one
+        # contiguous int16 -> float32 cast per channel (strided casts
+        # straight into the outputs are 4-6x slower).
         if self.datatype == "cf32_le":
             raw = _scratch(scratch, "cf32", 2 * n, "<c8")
             with open(self.data_path, "rb") as fh:
                 fh.seek(lo * 16)
                 got = fh.readinto(raw)
+            self._check_read(got, raw, lo)
             frames = raw.reshape(-1, 2)
+            np.copyto(reference[a:b], frames[:, 0])
+            np.copyto(surveillance[a:b], frames[:, 1])
         else:
             raw = _scratch(scratch, "ci16", 4 * n, "<i2")
             with open(self.data_path, "rb") as fh:
                 fh.seek(lo * 8)
                 got = fh.readinto(raw)
-            f32 = _scratch(scratch, "f32", 4 * n, np.float32)
-            np.copyto(f32, raw, casting="unsafe")
-            frames = f32.view(np.complex64).reshape(-1, 2)
+            self._check_read(got, raw, lo)
+            words = raw.view("<u4").reshape(-1, 2)
+            for ch, out in enumerate((reference, surveillance)):
+                w = _scratch(scratch, f"w{ch}", n, "<u4")
+                np.copyto(w, words[:, ch])
+                np.copyto(out[a:b].view(np.float32), w.view("<i2"), casting="unsafe")
+
+    def _check_read(self, got, raw, lo):
         if got != raw.nbytes:
             raise CaptureError(self.data_path, "(file)", f"short read at sample {lo}: the file changed size?")
-        np.copyto(reference[a:b], frames[:, 0])
-        np.copyto(surveillance[a:b], frames[:, 1])
 
     def iter_chunks(self, chunk_samples: int):
         """Yield ``(start, reference, surveillance)`` over the whole recording."""
