@@ -290,3 +290,24 @@ def test_worker_processes_give_the_in_process_result(small_capture):
     assert times == sorted(times)
     stream.close()
     assert not mp.active_children()
+
+
+def test_worker_error_reaches_the_caller_as_itself(small_capture, tmp_path, monkeypatch):
+    """A CaptureError inside a worker process is raised by the consumer with
+    its file and field (run_cli prints it as one line)."""
+    import multiprocessing as mp
+    import os
+
+    from dtrack.errors import CaptureError
+    if "fork" not in mp.get_all_start_methods():
+        pytest.skip("the patch below reaches the workers only through fork")
+    parent = os.getpid()
+
+    def broken(self, n_blocks):
+        assert os.getpid() != parent          # raised in a worker, not here
+        raise CaptureError(self.rec.data_path, "(file)", "short read")
+    monkeypatch.setattr(ReceiverFrontend, "_advance", broken)
+    with pytest.raises(CaptureError) as info:
+        process_capture(small_capture, FrontendConfig(workers=2))
+    assert "short read" in str(info.value) and "sigmf-data" in str(info.value)
+    assert not mp.active_children()

@@ -202,7 +202,24 @@ def _receiver_worker(frontends, indices, queue):
                 if active:
                     queue.put((k, [(i, frontends[i].process(k)) for i in active]))
     except BaseException as exc:  # noqa: BLE001 - handed to the consumer, which re-raises it
-        queue.put((None, exc))
+        queue.put((None, _portable_exception(exc)))
+
+
+def _portable_exception(exc):
+    """``(class, args, attributes)`` of an exception: picklable even when its
+    ``__init__`` signature is not its ``args`` (the DtrackError family)."""
+    import traceback
+    state = {k: v for k, v in vars(exc).items() if not k.startswith("__")}
+    return type(exc), exc.args, state, "".join(traceback.format_exception(exc))
+
+
+def _rebuild_exception(portable):
+    cls, args, state, text = portable
+    exc = cls.__new__(cls)
+    exc.args = args
+    vars(exc).update(state)
+    exc.__cause__ = RuntimeError("in a front-end worker process:\n" + text)
+    return exc
 
 
 def _run(capture: Capture, config: FrontendConfig, progress=False):
@@ -252,7 +269,7 @@ def _run(capture: Capture, config: FrontendConfig, progress=False):
                             raise RuntimeError(f"front-end worker for receivers {g} died "
                                                f"(exit code {pr.exitcode})") from None
                 if kk is None:
-                    raise part
+                    raise _rebuild_exception(part)
                 if kk != k:
                     raise RuntimeError(f"front-end worker out of step: instant {kk}, expected {k}")
                 merged.extend(part)
