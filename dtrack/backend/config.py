@@ -106,7 +106,7 @@ class BackendConfig:
     startup_s: float = 4.0
     init_grid_m: float = 2.0
     init_margin_m: float = 20.0
-    region_wall_m: float = 5.0
+    region_wall_m: float = 1.0
     init_keep: int = 6
     init_horizon_s: float = 6.0
     hypothesis_delta: float = 15.0

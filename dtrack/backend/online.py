@@ -263,11 +263,49 @@ class OnlineTracker:
         cov = self.smoother.marginalCovariance(P(k))
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(cov))):
             raise RuntimeError("non-finite estimate")
+        p, v, cov = self._mixture(k, np.array(p[:d]), np.array(v[:d]), np.array(cov[:d, :d]))
         self.emitted["t_s"].append(float(self.grid.t0_s + k * self.grid.step_s))
-        self.emitted["p"].append(np.array(p[:d]))
-        self.emitted["v"].append(np.array(v[:d]))
-        self.emitted["cov"].append(np.array(cov[:d, :d]))
+        self.emitted["p"].append(p)
+        self.emitted["v"].append(v)
+        self.emitted["cov"].append(cov)
         self.emitted["latency_ms"].append(latency_ms)
+
+    def _mixture(self, k, p, v, cov):
+        """While start-up hypotheses live, widen the covariance by their spread.
+
+        Each live hypothesis j is a mode with weight ``w_j ~ exp(-rank_j)``
+        (rank: cost plus region prior, a negative log posterior).  The active
+        one's mode is the smoother's estimate ``p``; another's is its last
+        re-check solution at state ``k`` (continued at constant velocity past
+        its end).  The emitted mean stays the active (most probable) mode, and
+        the emitted covariance is the Gaussian sum's second moment about it::
+
+            C = P + sum_j w_j (mu_j - p)(mu_j - p)^T
+
+        so it stays honest while the data cannot yet tell the modes apart.
+        (The mixture *mean* was measured too: it pulls a right pick towards a
+        wrong mode tens of metres away by a few metres whenever that mode's
+        weight is a few per cent, and raised the causal p90; so it is not
+        emitted.)  With one hypothesis this is the smoother's estimate.
+        """
+        hyps = getattr(self, "_hyps", None)
+        if not hyps or len(hyps) < 2:
+            return p, v, cov
+        d = self.dim
+        ranks = np.array([h["rank"] for h in hyps], dtype=float)
+        if not np.all(np.isfinite(ranks)):
+            return p, v, cov
+        w = np.exp(-(ranks - ranks.min()))
+        w /= w.sum()
+        for j, h in enumerate(hyps):
+            if j == self._active:
+                continue
+            x = h["x"]
+            last = min(k, len(x) - 1)
+            mu = x[last, :d] + (k - last) * self.grid.step_s * x[last, d:]
+            dev = mu - p
+            cov = cov + w[j] * np.outer(dev, dev)
+        return p, v, cov
 
     def _record_window(self):
         """Copy the smoother's current estimates of the states it still holds."""
@@ -403,6 +441,19 @@ class OnlineTracker:
             active = best
         else:
             active = self._active
+            x = self._hyps[active]["x"]
+            # The active hypothesis re-solved on all data can leave the
+            # smoother's track (a wrong start-up mode whose LM solve slides
+            # onto the right one): the fixed-lag smoother, its past
+            # marginalised, would not follow for seconds, so re-seed it.
+            k0 = self._window_first
+            if np.abs(x[k0:n, :d] - self._x[k0:n, :d]).max() > MINIMUM_SEPARATION_M:
+                self._x[:n] = x
+                self._seed_smoother(full, x, first_state=0)
+                self._record_window()
+                self.rebuilds.append({"t_s": float(t_s), "error": "active hypothesis re-solved away",
+                                      "window_start_s": float(self.grid.t0_s),
+                                      "cost": self._hyps[active]["cost"]})
         keep = [i for i in kept if self._hyps[i]["rank"] <= floor + cfg.hypothesis_delta or i == active]
         self._hyps = [self._hyps[i] for i in keep]
         self._active = keep.index(active)
