@@ -103,6 +103,29 @@ def _cpu_s():
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
+_TIME_TREE = r"""
+import json, os, resource, sys, time
+sys.path.insert(0, sys.argv[1])
+from dtrack.frontend import FrontendConfig, process_capture
+assert process_capture.__code__.co_filename.startswith(sys.argv[1])
+def cpu():
+    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+t, c = time.perf_counter(), cpu()
+r = process_capture(sys.argv[2], FrontendConfig(workers=int(sys.argv[3])))
+print(json.dumps({"wall_s": time.perf_counter() - t, "cpu_s": cpu() - c, "rows": len(r.measurements)}))
+"""
+
+
+def time_other_tree(tree, capture_dir, workers):
+    """Wall and CPU seconds of ``process_capture`` from another source tree
+    (e.g. an older commit, ``git archive COMMIT dtrack | tar -x -C DIR``) on
+    the same capture, in a fresh interpreter."""
+    out = subprocess.run([sys.executable, "-c", _TIME_TREE, str(Path(tree).resolve()), str(capture_dir),
+                          str(workers)], check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
 def evaluate(capture_dir, result, config):
     info, scenario, sim_cfg = read_sim_info(capture_dir)
     site, flight, _ = scenario.build()
@@ -186,6 +209,9 @@ def main(argv=None):
     p.add_argument("--workers", type=int, default=FrontendConfig().workers,
                    help="FrontendConfig.workers for the timed run (default %(default)s)")
     p.add_argument("--baseline-hops", type=int, default=4, help="hops timed per receiver for the baseline")
+    p.add_argument("--compare-tree", type=Path, default=None,
+                   help="also time process_capture from this source tree (a folder holding dtrack/, e.g. an "
+                        "older commit) on the same capture, right after this tree's run")
     p.add_argument("--rss", type=float, default=0.0,
                    help="also measure the peak RSS of scripts/frontend.py on a noise capture of this many "
                         "seconds (3 receivers, 2.5 MS/s, ci16; e.g. 60); 0: skip")
@@ -219,6 +245,13 @@ def main(argv=None):
                    "load_avg_1min": round(os.getloadavg()[0], 2), "realtime_x": round(fast_rt, 2),
                    "realtime_x_per_cpu_second": round(info["duration_s"] / fe_cpu, 2),
                    "baseline_realtime_x": round(base_rt, 3), "speedup_vs_baseline": round(fast_rt / base_rt, 1)}
+            if args.compare_tree is not None:
+                other = time_other_tree(args.compare_tree, cap, args.workers)
+                row.update({"other_tree_frontend_s": round(other["wall_s"], 2),
+                            "other_tree_cpu_s": round(other["cpu_s"], 2),
+                            "other_tree_realtime_x": round(info["duration_s"] / other["wall_s"], 2),
+                            "other_tree_rows": other["rows"], "rows": len(result.measurements),
+                            "speedup_vs_other_tree": round(other["wall_s"] / fe_s, 2)})
             rows.append(row)
             print(json.dumps(row), flush=True)
             if not args.keep:
