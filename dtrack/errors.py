@@ -31,9 +31,14 @@ class InputError(DtrackError):
     def __init__(self, path, field: str, message: str, line: int | None = None):
         self.path = os.fspath(path)
         self.field = field
+        self.message = message
         self.line = line
         where = self.path if line is None else f"{self.path}:{line}"
         super().__init__(f"{where}: {field}: {message}")
+
+    def __reduce__(self):
+        # picklable as itself, so worker processes can pass it on
+        return (type(self), (self.path, self.field, self.message, self.line))
 
 
 class SiteError(InputError):

@@ -207,3 +207,14 @@ def test_library_errors_carry_file_and_field(tmp_path):
     with pytest.raises(CsvFormatError) as exc:
         read_dopplers(make_case(tmp_path / "b", dopplers=DOPPLERS + "0.35,rx9,1\n") / "dopplers.csv", ["rx1", "rx2"])
     assert exc.value.line == 5
+
+
+def test_input_errors_survive_pickling():
+    # worker processes hand errors back to the consumer
+    import pickle
+
+    from dtrack.errors import CaptureError
+    err = pickle.loads(pickle.dumps(CaptureError("/x/rx1.sigmf-meta", "core:frequency", "mismatch", 3)))
+    assert isinstance(err, CaptureError)
+    assert (err.path, err.field, err.line) == ("/x/rx1.sigmf-meta", "core:frequency", 3)
+    assert str(err) == "/x/rx1.sigmf-meta:3: core:frequency: mismatch"
