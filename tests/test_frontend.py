@@ -311,3 +311,23 @@ def test_worker_error_reaches_the_caller_as_itself(small_capture, tmp_path, monk
         process_capture(small_capture, FrontendConfig(workers=2))
     assert "short read" in str(info.value) and "sigmf-data" in str(info.value)
     assert not mp.active_children()
+
+
+def _rows_in_daemon(capture, queue):
+    try:
+        queue.put(len(process_capture(capture, FrontendConfig(workers=2)).filtered))
+    except BaseException as exc:  # noqa: BLE001 - reported to the test
+        queue.put(repr(exc))
+
+
+def test_inside_a_daemonic_process_runs_in_process(small_capture):
+    """Daemonic processes (Dask workers) may not have children: the front end
+    then runs its receivers in-process, with the same result."""
+    import multiprocessing as mp
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_rows_in_daemon, args=(small_capture, q), daemon=True)
+    p.start()
+    got = q.get(timeout=120)
+    p.join()
+    assert got == len(process_capture(small_capture, FrontendConfig(workers=1)).filtered)

@@ -178,10 +178,14 @@ def _instants(frontends):
 
 
 def _worker_count(config: FrontendConfig, n_receivers: int) -> int:
-    """Worker processes: none for ``workers = 1`` or one receiver; else one per
-    receiver, at most ``2 workers`` (3 receivers on 2 cores: 3 processes
-    share the cores evenly, where 2 would leave one core doing 2 of 3)."""
+    """Worker processes: none for ``workers = 1``, one receiver, or inside a
+    daemonic process (which may not start children); else one per receiver,
+    at most ``2 workers`` (3 receivers on 2 cores: 3 processes share the
+    cores evenly, where 2 would leave one core doing 2 of 3)."""
+    import multiprocessing as mp
     if config.workers <= 1 or n_receivers <= 1:
+        return 0
+    if mp.current_process().daemon:  # e.g. inside a Dask worker: no children allowed
         return 0
     return min(n_receivers, 2 * config.workers)
 
