@@ -346,7 +346,7 @@ def track_case(case_dir, out_dir, config: BackendConfig = BackendConfig(), *,
     frontend_info = None
     out.mkdir(parents=True, exist_ok=True)
     if use_capture:
-        from dtrack.frontend import FrontendConfig, stream_capture
+        from dtrack.frontend import FrontendConfig, StreamRecord, stream_capture
         from dtrack.io.capture import read_capture
         fe = frontend_config or FrontendConfig()
         read_capture(case)  # every check of the capture before any work
@@ -357,9 +357,10 @@ def track_case(case_dir, out_dir, config: BackendConfig = BackendConfig(), *,
             from dtrack.backend.online import MeasurementBatch
             rows = []
             t_fe = [0.0]
+            record = StreamRecord() if plots else None
 
             def batches():
-                stream = stream_capture(case, fe, progress=progress)
+                stream = stream_capture(case, fe, progress=progress, record=record)
                 while True:
                     t0 = time.perf_counter()
                     try:
@@ -375,8 +376,12 @@ def track_case(case_dir, out_dir, config: BackendConfig = BackendConfig(), *,
             result = track_measurements(site, batches(), config)
             measurements = _concat_rows(rows)
             write_dopplers(out / "dopplers.csv", measurements, protected)
+            written = [str(out / "dopplers.csv")]
+            if plots:
+                from dtrack.plots.spectrogram import write_spectrograms
+                written += write_spectrograms(out, case, record, fe.window_s, protected=protected)
             frontend_info = _frontend_info(measurements, np.array([r[0] for r in rows]), t_fe[0],
-                                           [str(out / "dopplers.csv")], "causal (Kalman filter)")
+                                           written, "causal (Kalman filter)")
         else:
             measurements, frontend_info = run_frontend_outputs(case, out, fe, plots=plots,
                                                                progress=progress, protected=protected)

@@ -331,3 +331,16 @@ def test_inside_a_daemonic_process_runs_in_process(small_capture):
     got = q.get(timeout=120)
     p.join()
     assert got == len(process_capture(small_capture, FrontendConfig(workers=1)).filtered)
+
+
+def test_stream_record_matches_batch_result(small_capture):
+    from dtrack.frontend import StreamRecord, process_capture, stream_capture
+    cfg = FrontendConfig()
+    record = StreamRecord()
+    rows = list(stream_capture(small_capture, cfg, record=record))
+    batch = process_capture(small_capture, cfg)
+    assert len(record.measurements) == sum(len(r[1]) for r in rows)
+    np.testing.assert_allclose(record.measurements.doppler_hz, batch.filtered.doppler_hz)
+    for rid, spec in batch.spectrogram.items():
+        np.testing.assert_array_equal(record.spectrogram[rid].t_s, spec.t_s)
+        np.testing.assert_allclose(record.spectrogram[rid].power_db, spec.power_db)

@@ -65,6 +65,10 @@ def test_capture_online_consumes_the_stream(capture, tmp_path):
     assert summary["mode"] == "online" and summary["frontend"]["kind"].startswith("causal")
     online = read_track(tmp_path / "o" / "track_online.csv")
     assert "latency_ms" in online.extra
+    assert all((tmp_path / "o" / f"spectrogram_{r}.png").exists() for r in ("rx1", "rx2", "rx3"))
+    # what the tracker consumed is what dopplers.csv holds: the causal filter's output
+    m = read_dopplers(tmp_path / "o" / "dopplers.csv", ["rx1", "rx2", "rx3"])
+    assert len(m) == summary["frontend"]["dopplers"] >= summary["measurements"]
     assert summary["truth"]["p90_m"] < 1.0
 
 

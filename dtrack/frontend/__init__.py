@@ -8,6 +8,8 @@ driven hop by hop with bounded memory by :mod:`.stream`.
 """
 
 from dtrack.frontend.config import FrontendConfig
-from dtrack.frontend.stream import FrontendResult, Spectrogram, process_capture, stream_capture
+from dtrack.frontend.stream import (FrontendResult, Spectrogram, StreamRecord, process_capture,
+                                    stream_capture)
 
-__all__ = ["FrontendConfig", "FrontendResult", "Spectrogram", "process_capture", "stream_capture"]
+__all__ = ["FrontendConfig", "FrontendResult", "Spectrogram", "StreamRecord", "process_capture",
+           "stream_capture"]

@@ -436,8 +436,36 @@ def process_capture(capture_dir, config: FrontendConfig = FrontendConfig(), prog
     return FrontendResult(dm(rows_s), dm(rows_raw), dm(rows_filt), spectrogram, detections, np.array(instants))
 
 
-def stream_capture(capture_dir, config: FrontendConfig = FrontendConfig(), progress=False):
+@dataclass
+class StreamRecord:
+    """What an online run of the front end saw, kept for the plots.
+
+    Filled by :func:`stream_capture` when passed as ``record``: the same
+    ``spectrogram`` and ``raw`` (associated detections) as a
+    :class:`FrontendResult`, and as ``measurements`` the causal filter's
+    Dopplers (what the online tracker consumed), so
+    :func:`dtrack.plots.spectrogram.write_spectrograms` draws either.
+    Complete once the stream is exhausted.
+    """
+
+    spectrogram: dict = field(default_factory=dict)
+    raw: DopplerMeasurements | None = None
+    measurements: DopplerMeasurements | None = None
+
+
+def stream_capture(capture_dir, config: FrontendConfig = FrontendConfig(), progress=False,
+                   record: StreamRecord | None = None):
     """Online front end: per-instant batches in time order, causal filter only.
+
+    Parameters
+    ----------
+    capture_dir : path-like
+    config : FrontendConfig
+    progress : bool
+        Progress bar (tqdm) on stderr.
+    record : StreamRecord, optional
+        Filled with the spectrogram and the detections as the stream runs
+        (memory grows with the capture, as for :func:`process_capture`).
 
     Yields
     ------
@@ -451,8 +479,33 @@ def stream_capture(capture_dir, config: FrontendConfig = FrontendConfig(), progr
     """
     capture = read_capture(capture_dir)
     ids = np.array([r.receiver_id for r in capture.recordings])
-    for k, t, results, _ in _run(capture, config, progress):
+    spec_t = [[] for _ in ids]
+    spec_p = [[] for _ in ids]
+    raw, filt = ([], [], [], []), ([], [], [], [])
+    axes = None
+    for k, t, results, frontends in _run(capture, config, progress):
         sel = [(i, r.step) for i, r in results if np.isfinite(r.step.filtered_hz)]
+        if record is not None:
+            if axes is None:
+                axes = [f.doppler[f.span] for f in frontends]
+            for i, res in results:
+                spec_t[i].append(t)
+                spec_p[i].append(res.power_db)
+                if np.isfinite(res.step.f_hz):
+                    for col, v in zip(raw, (res.step.t_s, ids[i], res.step.f_hz, res.step.snr_db)):
+                        col.append(v)
+            for i, st in sel:
+                for col, v in zip(filt, (st.t_s, ids[i], st.filtered_hz, st.snr_db)):
+                    col.append(v)
         yield (t, ids[[i for i, _ in sel]] if sel else np.zeros(0, dtype=ids.dtype),
                np.array([s.filtered_hz for _, s in sel], dtype=float),
                np.array([s.snr_db for _, s in sel], dtype=float))
+    if record is not None:
+        def table(rows):
+            return DopplerMeasurements(np.array(rows[0], float), np.array(rows[1], str),
+                                       np.array(rows[2], float), np.array(rows[3], float))
+        record.spectrogram = {
+            rid: Spectrogram(np.array(spec_t[i]), axes[i] if axes else np.zeros(0),
+                             np.array(spec_p[i]) if spec_p[i] else np.zeros((0, len(axes[i]) if axes else 0)))
+            for i, rid in enumerate(ids)}
+        record.raw, record.measurements = table(raw), table(filt)
