@@ -289,6 +289,7 @@ def run_frontend_outputs(case_dir, out_dir, frontend_config, *, plots=True, prog
 def _frontend_info(measurements, instants_s, elapsed_s, written, kind) -> dict:
     duration = float(instants_s[-1] - instants_s[0]) + 0.05 if len(instants_s) else 0.0
     return {"dopplers": int(len(measurements)), "instants": int(len(instants_s)), "kind": kind,
+            "elapsed_covers": "front end",
             "per_receiver": {str(r): int(n) for r, n in zip(*np.unique(measurements.receiver,
                                                                        return_counts=True))},
             "elapsed_s": elapsed_s,
@@ -373,15 +374,20 @@ def track_case(case_dir, out_dir, config: BackendConfig = BackendConfig(), *,
                     if len(row[1]):
                         yield MeasurementBatch(float(row[0]), list(row[1]), np.asarray(row[2]),
                                                np.asarray(row[3]))
+            t_live = time.perf_counter()
             result = track_measurements(site, batches(), config)
+            t_live = time.perf_counter() - t_live
             measurements = _concat_rows(rows)
             write_dopplers(out / "dopplers.csv", measurements, protected)
             written = [str(out / "dopplers.csv")]
             if plots:
                 from dtrack.plots.spectrogram import write_spectrograms
                 written += write_spectrograms(out, case, record, fe.window_s, protected=protected)
-            frontend_info = _frontend_info(measurements, np.array([r[0] for r in rows]), t_fe[0],
+            # a live system's speed: front end and tracker together, wall clock
+            frontend_info = _frontend_info(measurements, np.array([r[0] for r in rows]), t_live,
                                            written, "causal (Kalman filter)")
+            frontend_info["elapsed_covers"] = "front end and online tracker together"
+            frontend_info["waiting_for_front_end_s"] = t_fe[0]
         else:
             measurements, frontend_info = run_frontend_outputs(case, out, fe, plots=plots,
                                                                progress=progress, protected=protected)
@@ -465,8 +471,9 @@ def human_summary(summary: dict) -> str:
     if "frontend" in summary:
         fe = summary["frontend"]
         rt = fe["real_time_factor"]
-        lines.insert(0, f"front end: {fe['dopplers']} {fe['kind']} Dopplers over {fe['instants']} instants, "
-                        f"{fe['elapsed_s']:.1f} s ({rt:.1f}x real time)" if rt else "front end: no instants")
+        lines.insert(0, f"front end: {fe['dopplers']} {fe['kind']} Dopplers over {fe['instants']} instants; "
+                        f"{fe['elapsed_covers']}: {fe['elapsed_s']:.1f} s ({rt:.1f}x real time)"
+                        if rt else "front end: no instants")
     if "online" in summary:
         o = summary["online"]
         lines.append(f"online: start-up {o['startup_s']:.2f} s, {o['steps']} causal steps, latency "
