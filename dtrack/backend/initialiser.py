@@ -42,6 +42,14 @@ SCORE_CLIP = 25.0
 #: ``(depth / GROUND_WALL_M)^2 / 2`` in the ranking and in the grid score, m.
 GROUND_WALL_M = 1.0
 
+#: Dead reckoning in 3-D: standard deviation of the weak zero-mean prior on
+#: the vertical velocity, m/s.  Four Dopplers pin the climb rate down poorly
+#: (receivers and illuminators lie near one plane), so unregularised fits
+#: let the height of a continued track run away (tens of metres below the
+#: ground over a minute), and LM from there ends in a wrong minimum.  Used
+#: only to generate starts, never in a solve.
+CLIMB_PRIOR_MPS = 1.0
+
 #: Two refined solutions whose positions differ by less than this everywhere
 #: are the same local minimum, m.
 MINIMUM_SEPARATION_M = 1.0
@@ -132,6 +140,9 @@ def dead_reckon(problem: Problem, starts_m, n_states: int | None = None):
     v = np.zeros((c, d))
     dt = problem.grid.step_s
     ridge = 1e-6 * np.eye(d)
+    if d == 3:
+        # the climb-rate prior, in the fit's units (Hz^2 per (m/s)^2)
+        ridge[2, 2] += (sigma / CLIMB_PRIOR_MPS) ** 2
     for k in range(n):
         f = table[k]
         have = np.isfinite(f)
@@ -149,6 +160,9 @@ def dead_reckon(problem: Problem, starts_m, n_states: int | None = None):
         x[:, k, :d] = p
         x[:, k, d:] = v
         p = p + v * dt
+        if d == 3:
+            # the target flies above the ground: a start is not continued below it
+            p[:, 2] = np.maximum(p[:, 2], 0.0)
     # States before the first Dopplers (the grid's lead-in) hold no velocity fit
     # yet: give them the first fitted velocity, back-propagated.
     first = int(np.argmax(np.isfinite(table).sum(1) >= d)) if n else 0
@@ -160,8 +174,38 @@ def dead_reckon(problem: Problem, starts_m, n_states: int | None = None):
     return x, score
 
 
+#: 3-D continuation: the solved span grows by this factor per stage.
+CONTINUATION_GROWTH = 1.5
+
+
 def extend_by_dead_reckoning(problem: Problem, x_head: np.ndarray) -> np.ndarray:
-    """States over the whole grid continuing a solved head ``x_head`` (h, 2 d)."""
+    """States over the whole grid continuing a solved head ``x_head`` (h, 2 d).
+
+    2-D: one dead-reckoned tail.  3-D: the weakly observed height makes a
+    long dead-reckoned tail drift by tens of metres, and LM from there ends in
+    a wrong minimum even from the true head (measured: L seed 0, cost 1133
+    against 1005).  So the track is continued in stages: dead-reckon until the
+    solved span has grown by :data:`CONTINUATION_GROWTH`, solve that span by
+    LM, and repeat until the whole grid is covered.
+    """
+    if problem.dim == 3 and len(x_head) < problem.n_states:
+        x = np.asarray(x_head, dtype=float)
+        t_first = float(problem.t_s.min())
+        step = problem.grid.step_s
+        span_s = max(len(x) * step, 1.0)
+        while len(x) < problem.n_states:
+            span_s *= CONTINUATION_GROWTH
+            sub = problem.subset(t_first + span_s)
+            if sub.n_states <= len(x):
+                continue
+            x0 = _extend_once(sub, x)
+            x = levenberg_marquardt(sub, x0, max_iterations=problem.config.max_iterations).x
+        return x[:problem.n_states]
+    return _extend_once(problem, x_head)
+
+
+def _extend_once(problem: Problem, x_head: np.ndarray) -> np.ndarray:
+    """One dead-reckoned tail after ``x_head``, over the problem's grid."""
     d = problem.dim
     h = len(x_head)
     if h >= problem.n_states:
