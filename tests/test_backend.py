@@ -230,3 +230,44 @@ def test_enu_to_geodetic():
     assert (lat[1] - lat[0]) * 110760 == pytest.approx(1000.0, rel=2e-3)
     assert (lon[2] - lon[0]) * 111320 * np.cos(np.radians(22.6025)) == pytest.approx(1000.0, rel=3e-3)
     assert alt[2] == pytest.approx(50.0 + 1000.0**2 / (2 * 6.378e6), abs=0.01)
+
+
+def test_online_covariance_holds_the_live_hypotheses_spread():
+    """While two start-up modes live, the emitted covariance is the Gaussian sum's
+    second moment about the active mode: P + w (mu - p)(mu - p)^T, w = e^-dr / (1 + e^-dr)."""
+    from dtrack.backend.models import StateGrid
+    from dtrack.backend.online import OnlineTracker
+    site, _, _ = _case("L", seed=1)
+    tr = OnlineTracker(site, BackendConfig())
+    tr.dim, tr.grid = 2, StateGrid(0.0, 0.05, 20)
+    other = np.zeros((10, 4))
+    other[:, 0] = 30.0 + np.arange(10)      # x = 30 m + 1 m per state
+    other[:, 2] = 20.0                      # vx = 20 m/s (1 m per 0.05 s state)
+    tr._hyps = [{"x": np.zeros((10, 4)), "rank": 100.0}, {"x": other, "rank": 101.5}]
+    tr._active = 0
+    p, v, P0 = np.array([1.0, 2.0]), np.array([0.5, 0.0]), np.diag([0.3, 0.2])
+    w = np.exp(-1.5) / (1 + np.exp(-1.5))
+    for k, mu in ((4, np.array([34.0, 0.0])), (14, np.array([44.0, 0.0]))):  # 14: past its end
+        pe, ve, C = tr._mixture(k, p, v, P0)
+        np.testing.assert_array_equal(pe, p)
+        np.testing.assert_array_equal(ve, v)
+        np.testing.assert_allclose(C, P0 + w * np.outer(mu - p, mu - p), rtol=1e-12)
+    tr._hyps = tr._hyps[:1]
+    np.testing.assert_array_equal(tr._mixture(4, p, v, P0)[2], P0)
+
+
+def test_three_d_staged_continuation_stays_on_the_true_branch():
+    """3-D: continuing the true first 6 s over the whole flight in stages and
+    solving ends near the truth (a single dead-reckoned tail drifted ~20 m in height
+    and LM ended in a wrong minimum, cost 1133.5 against 1009.7)."""
+    site, flight, meas = _case("L", "3d", seed=0)
+    cfg = BackendConfig()
+    problem = build_problem(site, meas, cfg)
+    head = problem.subset(float(problem.t_s.min()) + cfg.init_horizon_s)
+    xh = levenberg_marquardt(head, _true_states(head, flight)).x
+    x0 = extend_by_dead_reckoning(problem, xh)
+    assert x0.shape == (problem.n_states, 6)
+    sol = levenberg_marquardt(problem, x0)
+    truth = _true_states(problem, flight)
+    assert np.abs(sol.x[:, :3] - truth[:, :3]).max() < 5.0
+    assert sol.x[:, 2].min() > 0.0

@@ -183,8 +183,8 @@ def extend_by_dead_reckoning(problem: Problem, x_head: np.ndarray) -> np.ndarray
 
     2-D: one dead-reckoned tail.  3-D: the weakly observed height makes a
     long dead-reckoned tail drift by tens of metres, and LM from there ends in
-    a wrong minimum even from the true head (measured: L seed 0, cost 1133
-    against 1005).  So the track is continued in stages: dead-reckon until the
+    a wrong minimum even from the true head (measured: 3-D L seed 0, cost
+    1133.5 against 1009.7).  So the track is continued in stages: dead-reckon until the
     solved span has grown by :data:`CONTINUATION_GROWTH`, solve that span by
     LM, and repeat until the whole grid is covered.
     """
@@ -195,8 +195,9 @@ def extend_by_dead_reckoning(problem: Problem, x_head: np.ndarray) -> np.ndarray
         span_s = max(len(x) * step, 1.0)
         while len(x) < problem.n_states:
             span_s *= CONTINUATION_GROWTH
-            sub = problem.subset(t_first + span_s)
-            if sub.n_states <= len(x):
+            last = t_first + span_s >= float(problem.t_s.max())
+            sub = problem if last else problem.subset(t_first + span_s)
+            if sub.n_states <= len(x) and not last:
                 continue
             x0 = _extend_once(sub, x)
             x = levenberg_marquardt(sub, x0, max_iterations=problem.config.max_iterations).x
