@@ -52,8 +52,11 @@ from factors import P, V
 SEED_PRIOR_STD = (10.0, 10.0)
 
 #: A start-up hypothesis replaces the active one only when its cost is lower
-#: by more than this (a likelihood ratio of e), so near-ties do not flip-flop.
-SWITCH_MARGIN = 1.0
+#: by more than this (a likelihood ratio of e^0.25), so near-ties do not
+#: flip-flop.  It was 1: on V seed 0 the true mode was cheaper by 0.3-0.7 for
+#: a second before it won (p90 12.1 m; 0.95 m with 0.25; 30 runs pooled 0.86x
+#: -> 0.85x the filtering bound).
+SWITCH_MARGIN = 0.25
 
 
 @dataclass
