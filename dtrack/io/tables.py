@@ -142,25 +142,40 @@ def read_dopplers(path, receiver_ids=None) -> DopplerMeasurements:
     return _parse_dopplers(path, _read_lines(path, "dopplers.csv"), receiver_ids)
 
 
+def _measurement_rows(path, lines, columns, receiver_ids):
+    """The rows of a dopplers.csv or detections.csv, parsed cell by cell.
+
+    Yields ``(lineno, t_text, t_s, receiver, doppler_hz, snr_db)``;
+    ``snr_db`` is None where the header has no ``snr_db`` column.  The
+    ordering rules, which differ between the two files, are the caller's.
+    """
+    known = None if receiver_ids is None else set(receiver_ids)
+    has_snr = "snr_db" in columns
+    for lineno, cells in _rows(path, lines, columns):
+        yield (lineno, cells[0],
+               _float(path, lineno, "t_s", cells[0]),
+               _receiver(path, lineno, cells[1], known),
+               _float(path, lineno, "doppler_hz", cells[2]),
+               _float(path, lineno, "snr_db", cells[3]) if has_snr else None)
+
+
 def _parse_dopplers(path, lines, receiver_ids=None) -> DopplerMeasurements:
     columns = _check_header(path, lines[0], (DOPPLER_COLUMNS, DOPPLER_COLUMNS_SNR))
-    known = None if receiver_ids is None else set(receiver_ids)
     t, rx, f, snr = [], [], [], []
     last = {}
-    for lineno, cells in _rows(path, lines, columns):
-        t_s = _float(path, lineno, "t_s", cells[0])
-        receiver = _receiver(path, lineno, cells[1], known)
+    for lineno, t_text, t_s, receiver, doppler_hz, snr_db in _measurement_rows(
+            path, lines, columns, receiver_ids):
         if receiver in last and t_s <= last[receiver]:
             what = "duplicate" if t_s == last[receiver] else "decreasing"
-            raise CsvFormatError(path, "t_s", f"{what} time {cells[0]} for receiver {receiver!r} "
+            raise CsvFormatError(path, "t_s", f"{what} time {t_text} for receiver {receiver!r} "
                                  f"(times must increase strictly per receiver)", line=lineno)
         last[receiver] = t_s
         t.append(t_s)
         rx.append(receiver)
-        f.append(_float(path, lineno, "doppler_hz", cells[2]))
-        if len(columns) == 4:
-            snr.append(_float(path, lineno, "snr_db", cells[3]))
-    return DopplerMeasurements(np.array(t), np.array(rx), np.array(f), np.array(snr) if snr else None)
+        f.append(doppler_hz)
+        snr.append(snr_db)
+    return DopplerMeasurements(np.array(t), np.array(rx), np.array(f),
+                               np.array(snr) if len(columns) == 4 else None)
 
 
 def read_detections(path, receiver_ids=None) -> Detections:
@@ -188,18 +203,16 @@ def read_detections(path, receiver_ids=None) -> Detections:
 
 def _parse_detections(path, lines, receiver_ids=None) -> Detections:
     columns = _check_header(path, lines[0], (DETECTION_COLUMNS,))
-    known = None if receiver_ids is None else set(receiver_ids)
     t, rx, f, snr = [], [], [], []
-    rows = _rows(path, lines, columns) if len(lines) > 1 else ()
-    for lineno, cells in rows:
-        t_s = _float(path, lineno, "t_s", cells[0])
+    rows = _measurement_rows(path, lines, columns, receiver_ids) if len(lines) > 1 else ()
+    for lineno, t_text, t_s, receiver, doppler_hz, snr_db in rows:
         if t and t_s < t[-1]:
-            raise CsvFormatError(path, "t_s", f"decreasing time {cells[0]} after {t[-1]!r} "
+            raise CsvFormatError(path, "t_s", f"decreasing time {t_text} after {t[-1]!r} "
                                  "(rows must be ordered by t_s)", line=lineno)
         t.append(t_s)
-        rx.append(_receiver(path, lineno, cells[1], known))
-        f.append(_float(path, lineno, "doppler_hz", cells[2]))
-        snr.append(_float(path, lineno, "snr_db", cells[3]))
+        rx.append(receiver)
+        f.append(doppler_hz)
+        snr.append(snr_db)
     return Detections(np.array(t, dtype=float), np.array(rx, dtype=str), np.array(f, dtype=float),
                       np.array(snr, dtype=float))
 
