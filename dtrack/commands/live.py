@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import threading
 import time
 from datetime import datetime, timezone
@@ -28,6 +27,7 @@ from pathlib import Path
 
 from dtrack.backend.config import BackendConfig
 from dtrack.cli import ArgumentParser
+from dtrack.commands import stop_on_signals
 from dtrack.config import add_dataclass_flags, read_config, resolve
 from dtrack.errors import InputError
 from dtrack.frontend.config import FrontendConfig
@@ -92,12 +92,7 @@ def main(argv: list[str] | None = None, prog: str | None = None):
     from dtrack.live.state import PageState
     from dtrack.io.site import read_site
 
-    stop = threading.Event()
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    try:
+    with stop_on_signals() as stop:
         if args.replay is not None:
             return _replay(args, stop)
         if args.site is None:
@@ -137,9 +132,6 @@ def main(argv: list[str] | None = None, prog: str | None = None):
                           "trustworthy": final.get("trustworthy") if isinstance(final, dict) else None,
                           "error": report["error"] or (final.get("error") if isinstance(final, dict) else None)}),
               flush=True)
-    finally:
-        for sig, h in previous.items():
-            signal.signal(sig, h)
 
 
 def _replay(args, stop):

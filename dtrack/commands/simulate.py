@@ -83,9 +83,7 @@ def build_parser(prog: str | None = None) -> ArgumentParser:
 
 
 def _publish(args, capture):
-    import signal
-    import threading
-
+    from dtrack.commands import stop_on_signals
     from dtrack.live.publisher import CapturePublisher, print_description, source_flags
     from dtrack.live.sources import utc_ns
 
@@ -93,22 +91,16 @@ def _publish(args, capture):
     receivers = args.publish_receivers.split(",") if args.publish_receivers else None
     pub = CapturePublisher(capture, args.publish, args.publish_layout, receivers, epoch, args.publish_speed,
                            args.publish_chunk_s, args.publish_loop)
-    stop = threading.Event()
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    try:
-        pub.start()
-        print_description(pub)
-        print("listen with: dtrack live", capture / "site.json", " ".join(source_flags(pub.describe())),
-              flush=True)
-        while not stop.is_set() and any(t.is_alive() for t in pub._threads):
-            stop.wait(0.2)
-    finally:
-        pub.stop()
-        for sig, h in previous.items():
-            signal.signal(sig, h)
+    with stop_on_signals() as stop:
+        try:
+            pub.start()
+            print_description(pub)
+            print("listen with: dtrack live", capture / "site.json", " ".join(source_flags(pub.describe())),
+                  flush=True)
+            while not stop.is_set() and any(t.is_alive() for t in pub._threads):
+                stop.wait(0.2)
+        finally:
+            pub.stop()
     print(json.dumps({"published": pub.stats()}), flush=True)
 
 

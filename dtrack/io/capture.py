@@ -49,7 +49,7 @@ import numpy as np
 
 from dtrack.errors import CaptureError, DtrackError, UnknownIdError
 from dtrack.io.site import RecordingPair, Site, read_site
-from dtrack.io.strict import JsonProblem, as_float, load_json
+from dtrack.io.strict import JsonProblem, json_number, load_json, shown_json
 
 #: Datatypes of the contract (exactly SigMF's spelling: 8-bit types carry no
 #: endianness) and their bytes per complex sample of one channel.
@@ -351,26 +351,16 @@ class Capture:
         return max(r.end_s for r in self.recordings)
 
 
-def _shown(value) -> str:
-    text = json.dumps(value)
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
 def _number(meta_path, field, value, positive=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise CaptureError(meta_path, field, f"expected a number, got {_shown(value)}")
-    number = as_float(value)
-    if number is None:
-        raise CaptureError(meta_path, field, f"expected a finite number, got {_shown(value)}")
-    value = number
-    if positive and value <= 0:
-        raise CaptureError(meta_path, field, f"expected a positive number, got {value}")
-    return value
+    number, problem = json_number(value, positive)
+    if problem:
+        raise CaptureError(meta_path, field, problem)
+    return number
 
 
 def _count(meta_path, field, value):
     if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < 2 ** 53:
-        raise CaptureError(meta_path, field, f"expected a non-negative integer below 2^53, got {_shown(value)}")
+        raise CaptureError(meta_path, field, f"expected a non-negative integer below 2^53, got {shown_json(value)}")
     return value
 
 

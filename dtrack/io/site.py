@@ -22,7 +22,7 @@ import numpy as np
 from dtrack.errors import OutputError, SiteError, UnknownIdError
 from dtrack.geometry import wavelength_m
 from dtrack.io.atomic import write_text_atomic
-from dtrack.io.strict import JsonProblem, as_float, id_problem, load_json
+from dtrack.io.strict import JsonProblem, id_problem, json_number, load_json, shown_json
 
 SITE_FORMAT = "dtrack-site/1"
 
@@ -291,26 +291,16 @@ def _check_keys(path, where, obj, required, allowed):
         raise SiteError(path, f"{prefix}{key}", f"unknown field (allowed: {', '.join(sorted(allowed))})")
 
 
-def _shown(value) -> str:
-    text = json.dumps(value)
-    return text if len(text) <= 60 else text[:57] + "..."
-
-
 def _number(path, where, value, positive=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise SiteError(path, where, f"expected a number, got {_shown(value)}")
-    number = as_float(value)
-    if number is None:
-        raise SiteError(path, where, f"expected a finite number, got {_shown(value)}")
-    value = number
-    if positive and value <= 0:
-        raise SiteError(path, where, f"expected a positive number, got {value}")
-    return value
+    number, problem = json_number(value, positive)
+    if problem:
+        raise SiteError(path, where, problem)
+    return number
 
 
 def _identifier(path, where, value):
     if not isinstance(value, str) or not value:
-        raise SiteError(path, where, f"expected a non-empty string, got {_shown(value)}")
+        raise SiteError(path, where, f"expected a non-empty string, got {shown_json(value)}")
     problem = id_problem(value)
     if problem:
         raise SiteError(path, where, f"{problem} (ids may not hold commas, control characters, line "
@@ -320,7 +310,7 @@ def _identifier(path, where, value):
 
 def _position(path, where, value):
     if not isinstance(value, list) or len(value) not in (2, 3):
-        raise SiteError(path, where, f"expected [x, y] or [x, y, z] in metres, got {_shown(value)}")
+        raise SiteError(path, where, f"expected [x, y] or [x, y, z] in metres, got {shown_json(value)}")
     xyz = [_number(path, f"{where}[{i}]", v) for i, v in enumerate(value)]
     if len(xyz) == 2:
         xyz.append(0.0)
@@ -331,7 +321,7 @@ def _base_name(path, where, value):
     if (not isinstance(value, str) or not value or "/" in value or "\\" in value or value in (".", "..")
             or id_problem(value) is not None):
         raise SiteError(path, where, "expected a base file name without directories, control characters "
-                                     f"or surrounding spaces, got {_shown(value)}")
+                                     f"or surrounding spaces, got {shown_json(value)}")
     return value
 
 
@@ -358,9 +348,9 @@ def parse_site(obj, path="site.json") -> Site:
     path = os.fspath(path)
     _check_keys(path, "", obj, {"format", "frame", "illuminators", "receivers"}, _TOP_KEYS)
     if obj["format"] != SITE_FORMAT:
-        raise SiteError(path, "format", f"expected {SITE_FORMAT!r}, got {_shown(obj['format'])}")
+        raise SiteError(path, "format", f"expected {SITE_FORMAT!r}, got {shown_json(obj['format'])}")
     if obj["frame"] != "enu":
-        raise SiteError(path, "frame", f"expected 'enu', got {_shown(obj['frame'])}")
+        raise SiteError(path, "frame", f"expected 'enu', got {shown_json(obj['frame'])}")
 
     origin = None
     if "origin" in obj:
@@ -426,7 +416,7 @@ def parse_site(obj, path="site.json") -> Site:
         ill = entry["illuminator"]
         if not isinstance(ill, str) or ill not in illuminators:
             raise SiteError(path, f"{where}.illuminator",
-                            f"unknown illuminator {_shown(ill)} (known: {', '.join(illuminators)})")
+                            f"unknown illuminator {shown_json(ill)} (known: {', '.join(illuminators)})")
         rec = _recording(path, f"{where}.recording", entry["recording"])
         # A two-recording receiver's reference may be shared (a KrakenSDR:
         # one reference channel, several surveillance channels); nothing else.

@@ -163,6 +163,27 @@ def as_float(value) -> float | None:
         return None
     return value if math.isfinite(value) else None
 
+def shown_json(value, width: int = 60) -> str:
+    """``value`` as JSON for an error message, cut to ``width`` characters."""
+    text = json.dumps(value)
+    return text if len(text) <= width else text[:width - 3] + "..."
+
+
+def json_number(value, positive: bool = False) -> tuple[float | None, str | None]:
+    """A JSON field's number, checked: ``(number, None)`` or ``(None, problem)``.
+
+    The problem is the end of a one-line error ("expected a finite number,
+    got ..."); the caller names the file and the field.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None, f"expected a number, got {shown_json(value)}"
+    number = as_float(value)
+    if number is None:
+        return None, f"expected a finite number, got {shown_json(value)}"
+    if positive and number <= 0:
+        return None, f"expected a positive number, got {number}"
+    return number, None
+
 
 def _bad_char(ch: str) -> bool:
     # control, format, surrogate, unassigned, private-use, line/paragraph separators
