@@ -34,6 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from dtrack.backend.banded import BandedInformation, SingularInformation, single_threaded_blas
 from dtrack.backend.graph import Problem
 from dtrack.backend.slices import drain, lm_units
 from dtrack.errors import NumericalError
@@ -110,15 +111,15 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):
-        H = (A.T @ A).tocsc()
+        system = _NormalEquations(A, problem.n_clock)
         g = A.T @ b
-        diag = H.diagonal() + 1e-9
+        del A
+        diag = system.diagonal() + 1e-9
         accepted = False
         while lam < 1e12:
-            damped = H + sp.diags(lam * diag, format="csc")
             try:
-                delta = spla.splu(damped, permc_spec="COLAMD").solve(-g)
-            except RuntimeError:
+                delta = system.solve_damped(lam * diag, -g)
+            except (RuntimeError, np.linalg.LinAlgError):
                 lam *= 10
                 yield units
                 continue
@@ -142,6 +143,32 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
         A, b, cost = problem.linearize(x, priors)
         yield units
     return Solution(x, cost, initial, it, converged)
+
+
+class _NormalEquations:
+    """``H = A^T A`` of one linearisation and its damped solves.
+
+    Without free clock offsets ``H`` is banded (:mod:`dtrack.backend.banded`:
+    a banded Cholesky, O(n u^2) time and ``(u + 1) n`` memory); the offsets'
+    columns couple every state they see, so with them a sparse LU.
+    """
+
+    def __init__(self, A, n_clock: int):
+        if n_clock:
+            self._banded = None
+            self._H = (A.T @ A).tocsc()
+        else:
+            self._banded = BandedInformation.from_jacobian(A)
+            self._H = None
+
+    def diagonal(self) -> np.ndarray:
+        return self._banded.diagonal() if self._H is None else self._H.diagonal()
+
+    def solve_damped(self, damping, rhs) -> np.ndarray:
+        """``(H + diag(damping))^{-1} rhs``; raises LinAlgError or RuntimeError when singular."""
+        if self._H is None:
+            return self._banded.solve_damped(damping, rhs)
+        return spla.splu(self._H + sp.diags(damping, format="csc"), permc_spec="COLAMD").solve(rhs)
 
 
 #: Newton steps on the clock offsets' profile at most (:func:`solve_with_clocks`).
@@ -283,24 +310,25 @@ def solve_with_clocks(problem: Problem, x0, *, priors=(), max_iterations: int = 
     return Solution(x, cost, initial, iterations[0], converged, clock.copy())
 
 
+@single_threaded_blas
 def marginal_covariances(problem: Problem, x, *, priors=(), states=None, with_clock: bool = False,
                          clock_information=None):
     """Position and velocity marginal covariances at ``x``, in time linear in the track.
 
     The Gauss-Newton information ``H = A^T A`` of the graph linearised at
     ``x`` (:meth:`Problem.linearize`, the system the solver used) couples
-    state ``k`` only with states up to ``span = max(1, end - start index of
-    a window)`` away.  Grouped in super-states of ``span`` states, ``H`` is
-    block tridiagonal, and the diagonal blocks of its inverse come from one
-    forward Cholesky sweep and one backward sweep
-    (:func:`block_tridiagonal_marginals`): O(n span^2 (2 d)^3), where
+    state ``k`` only with the states of its windows and links, so it is
+    banded; its banded Cholesky and Takahashi's equations give the diagonal
+    blocks of its inverse in one backward sweep
+    (:meth:`dtrack.backend.banded.BandedCholesky.diagonal_blocks`):
+    O(n u^2) time and ``(u + 1) n`` memory for a band of ``u``, where
     ``gtsam.Marginals`` over the whole graph grew faster than the track
     (:func:`gtsam_marginal_covariances` gives the same numbers; a test
     compares them).
 
     Free clock offsets couple every state they see: with ``H_xx`` the
-    states' block (block tridiagonal as above), ``H_xc`` their coupling to
-    the offsets, ``Y = H_xx^{-1} H_xc`` (one sparse LU, ``n_clock``
+    states' block (banded as above), ``H_xc`` their coupling to
+    the offsets, ``Y = H_xx^{-1} H_xc`` (the same Cholesky, ``n_clock``
     right-hand sides) and the Schur complement ``S = H_cc - H_xc^T Y``, the
     offsets' covariance is ``S^{-1}`` and each state's block grows by
     ``Y_k S^{-1} Y_k^T`` (the blocks of the inverse of the arrow matrix):
@@ -325,22 +353,30 @@ def marginal_covariances(problem: Problem, x, *, priors=(), states=None, with_cl
     """
     A, _, _ = problem.linearize(x, priors)
     s, n = problem.state_size, problem.n_states
-    lay = problem.layout
-    # an interpolated window (a free clock) also touches the state after its end's
-    span = max(1, int(np.max(lay.end_index + problem.interpolated - lay.start_index))
-               if len(lay.end_index) else 1)
-    size = span * s
-    nb = -(-n // span)
-    H = (A.T @ A).tocsr()
-    del A
     nx, nc = n * s, problem.n_clock
+    A = A.tocsc()
+    H_xc = H_cc = None
+    if nc:
+        A_c = A[:, nx:]
+        H_xc = (A[:, :nx].T @ A_c).toarray()
+        H_cc = (A_c.T @ A_c).toarray()
+        del A_c
+    H = BandedInformation.from_jacobian(A, nx)
+    del A
+    try:
+        chol = H.cholesky()
+    except SingularInformation as exc:
+        k = min(exc.index // s, n - 1)
+        t_fail = float(problem.grid.t0_s + k * problem.grid.step_s)
+        raise NumericalError(
+            f"the Dopplers do not determine the track near t = {t_fail:.2f} s (the information "
+            "matrix is singular there: too few or degenerate Dopplers, e.g. a dead receiver or a "
+            "unit slip in the site)") from None
+    del H
     Y = S_inv = report = None
     if nc:
-        H_xc = H[:nx, nx:].toarray()
-        H_cc = H[nx:, nx:].toarray()
-        H = H[:nx, :nx].tocsr()
         try:
-            Y = spla.splu(H.tocsc(), permc_spec="COLAMD").solve(H_xc)
+            Y = chol.solve(H_xc)
             S = H_cc - H_xc.T @ Y if clock_information is None else np.asarray(clock_information, dtype=float)
             evals, evecs = np.linalg.eigh(0.5 * (S + S.T))
             if np.all(evals > 0):
@@ -358,53 +394,20 @@ def marginal_covariances(problem: Problem, x, *, priors=(), states=None, with_cl
             raise NumericalError("the Dopplers do not determine the track and the clock offsets together "
                                  "(singular information)") from None
         S_inv = 0.5 * (S_inv + S_inv.T)
-    pad = nb * size - n * s
-    if pad:
-        # states past the end of the grid: decoupled unit information, no effect on the others
-        H = sp.block_diag((H, sp.identity(pad)), format="csr")
-    # super-blocks read from H as the sweep needs them: no stack of dense blocks is stored
-    rows = [None, None]
-
-    def row(i):
-        if rows[0] != i:
-            rows[0], rows[1] = i, H[i * size:(i + 1) * size]
-        return rows[1]
-
-    def diag(i):
-        return row(i)[:, i * size:(i + 1) * size].toarray()
-
-    def upper(i):
-        return row(i)[:, (i + 1) * size:(i + 2) * size].toarray()
-
     states = np.arange(n) if states is None else np.asarray(list(states), dtype=int)
-    out = np.empty((len(states), s, s))
-    by_block = {}
-    for j, k in enumerate(states):
-        by_block.setdefault(int(k) // span, []).append((j, (int(k) % span) * s))
-
-    def keep(i, cov):
-        for j, off in by_block.get(i, ()):
-            out[j] = cov[off:off + s, off:off + s]
-            if Y is not None:
-                k = int(states[j])
-                yk = Y[k * s:(k + 1) * s]
-                out[j] += yk @ S_inv @ yk.T
-
-    try:
-        block_tridiagonal_marginals(diag, upper, nb, keep)
-    except np.linalg.LinAlgError as exc:
-        k = int(str(exc).split("block ")[-1]) if "block " in str(exc) else 0
-        t_fail = float(problem.grid.t0_s + min(k * span, n - 1) * problem.grid.step_s)
-        raise NumericalError(
-            f"the Dopplers do not determine the track near t = {t_fail:.2f} s (the information "
-            "matrix is singular there: too few or degenerate Dopplers, e.g. a dead receiver or a "
-            "unit slip in the site)") from None
+    out = chol.diagonal_blocks(s, states)
+    if Y is not None:
+        Yk = Y.reshape(n, s, nc)[states]
+        out += np.einsum("kic,cd,kjd->kij", Yk, S_inv, Yk)
+    if not np.all(np.isfinite(out)):
+        raise NumericalError("the track's covariance is not finite (singular information)")
     out = 0.5 * (out + np.swapaxes(out, 1, 2))
     if with_clock:
         return out, (report if report is not None else np.zeros((0, 0)))
     return out
 
 
+@single_threaded_blas
 def block_tridiagonal_marginals(diag, upper, n: int | None = None, keep=None):
     """Diagonal blocks of the inverse of a symmetric positive definite
     block-tridiagonal matrix, by Cholesky (a failed one says where).

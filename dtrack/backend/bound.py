@@ -58,15 +58,14 @@ Both handle 12 000 states in seconds.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 import scipy.sparse as sp
 from scipy.linalg import cho_factor, cho_solve
 from scipy.linalg.lapack import dpbtrf, dpbtrs
 
+from dtrack.backend.banded import single_threaded_blas
 from dtrack.backend.models import (ConstantVelocity, layout_windows, make_state_grid, measurement_times_s,
                                    predict_doppler)
 from dtrack.errors import DtrackError
@@ -124,20 +123,6 @@ class Bound:
 
 
 # --------------------------------------------------------------------- pieces
-
-def single_threaded_blas(fn):
-    """Run ``fn`` with one BLAS thread.
-
-    Its linear algebra is many small blocks; multi-threaded OpenBLAS spends
-    more time waking and spinning threads than computing (docs/evaluation.md
-    has the measurement).
-    """
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        with threadpool_limits(limits=1, user_api="blas"):
-            return fn(*args, **kwargs)
-    return wrapper
-
 
 def true_states(truth: Truth, t_s, altitude_m: float | None):
     """True positions and velocities at ``t_s`` (cubic spline of the truth).

@@ -46,6 +46,7 @@ from typing import Iterable
 import numpy as np
 from scipy import stats
 
+from dtrack.backend.banded import single_threaded_blas
 from dtrack.backend.batch import BatchResult, Solution, solve_batch
 from dtrack.backend.clock import ClockEstimate, clock_report, estimate_clock_offsets
 from dtrack.backend.calibration import MIN_DOF, MISFIT_OVERLAP_FACTOR, Calibration, calibrate
@@ -363,6 +364,7 @@ def _with_clocks(site: Site, measurements: DopplerMeasurements, problem: Problem
     return problem, final, rejected, est, calib
 
 
+@single_threaded_blas
 def run_batch(site: Site, measurements: DopplerMeasurements, config: BackendConfig,
               step_s: float | None = None) -> TrackerResult:
     """Batch mode on one segment: initialiser, LM on the whole graph, marginals (module doc)."""
@@ -449,6 +451,7 @@ def _leave_out(tracker: OnlineTracker, exc: DtrackError, dropped, errors):
     errors.append(exc)
 
 
+@single_threaded_blas
 def _smooth_online(site: Site, tracker: OnlineTracker, config: BackendConfig) -> TrackerResult:
     """The whole smoothed track of an online segment: LM from its online estimates."""
     t0 = time.perf_counter()

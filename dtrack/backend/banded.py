@@ -1,0 +1,290 @@
+r"""The information of a track as a banded matrix: solves and marginals in O(n).
+
+Where it sits: every Levenberg-Marquardt iteration of :mod:`dtrack.backend.batch`
+solves the damped normal equations of the whitened Jacobian ``A``, and the
+covariances are diagonal blocks of the inverse of ``H = A^T A``.  A row of
+``A`` reaches the states of one window (and a motion link two neighbours),
+so with the state-major column order ``H`` is banded:
+
+.. math::
+
+    H_{ij} = 0 \quad \text{for} \quad |i - j| > u, \qquad
+    u = \max_\text{rows} (\text{last column} - \text{first column})
+
+(``u = (span + 1) 2d - 1`` for windows ``span`` steps long).  It is held in
+LAPACK's upper band storage, ``ab[u + i - j, j] = H_ij`` for ``i <= j``:
+``(u + 1) n`` numbers, no fill-in.  The Cholesky factor ``H = U^T U``
+(LAPACK ``pbtrf``, through :func:`scipy.linalg.cholesky_banded`) has the
+same band, costs O(n u^2) and needs no more memory than ``H``; a sparse LU
+of the same matrix kept twice the band and a workspace.
+
+Marginals (:meth:`BandedCholesky.windows`): the entries of
+``Sigma = H^{-1}`` within the band follow from ``U`` alone (Takahashi's
+equations).  From ``U Sigma = U^{-T}`` (lower triangular, diagonal
+``1 / U_ii``), for a block of rows ``I`` and the next ``u`` indices ``K``:
+
+.. math::
+
+    \Sigma_{IK} = -U_{II}^{-1} U_{IK} \Sigma_{KK}, \qquad
+    \Sigma_{II} = U_{II}^{-1} \left(U_{II}^{-T} - U_{IK} \Sigma_{KI}\right)
+
+from the last block to the first; ``Sigma_KK`` is the previous block's
+window, so only one dense window of ``(c + u)^2`` numbers is kept (the
+block-tridiagonal sweep kept two dense blocks per super-state).
+
+The factorisation is of ``H`` scaled to unit diagonal, ``H_s = D^{-1/2} H D^{-1/2}``
+with ``D = diag(H)``: a pivot ``U_s,ii`` below :data:`SINGULAR_PIVOT` is a
+direction the data do not determine (to working precision), and the index
+where that happens says where in the track.
+
+References
+----------
+K. Takahashi, J. Fagan, M.-S. Chen, "Formation of a sparse bus impedance
+matrix and its application to short circuit study", PICA 1973.
+"""
+
+from __future__ import annotations
+
+import functools
+import re
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+from threadpoolctl import threadpool_limits
+
+#: A unit-diagonal Cholesky pivot below this is singular to working precision
+#: (the same threshold as the block sweep of :mod:`dtrack.backend.batch`).
+SINGULAR_PIVOT = 1e-7
+
+
+def single_threaded_blas(fn):
+    """Run ``fn`` with one BLAS thread.
+
+    Its linear algebra is many small blocks; multi-threaded OpenBLAS spends
+    more time waking and spinning threads than computing (docs/evaluation.md
+    has the measurement; on the 25 s four-receiver batch of docs/backend.md
+    the block sweeps took 4.5 s with two threads on a busy machine and 0.25 s
+    with one).
+    """
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with threadpool_limits(limits=1, user_api="blas"):
+            return fn(*args, **kwargs)
+    return wrapper
+
+
+class SingularInformation(np.linalg.LinAlgError):
+    """The information matrix is not positive definite (to working precision).
+
+    Attributes
+    ----------
+    index : int
+        Flat column where the factorisation failed (``index // (2 d)`` is the state).
+    """
+
+    def __init__(self, index: int, why: str):
+        super().__init__(f"{why} at column {index}")
+        self.index = int(index)
+
+
+def bandwidth(A) -> int:
+    """``u``: the largest column distance within one row of the sparse ``A`` (module doc)."""
+    A = sp.csr_matrix(A)
+    lengths = np.diff(A.indptr)
+    rows = np.flatnonzero(lengths)
+    if not len(rows):
+        return 0
+    starts = A.indptr[rows]
+    lo = np.minimum.reduceat(A.indices, starts)
+    hi = np.maximum.reduceat(A.indices, starts)
+    return int((hi - lo).max())
+
+
+class BandedInformation:
+    """``H = A^T A`` in upper band storage (module doc).
+
+    Parameters
+    ----------
+    ab : ndarray, shape (u + 1, n)
+        ``ab[u + i - j, j] = H_ij`` for ``0 <= j - i <= u``.
+    """
+
+    def __init__(self, ab: np.ndarray):
+        self.ab = ab
+        self.u = ab.shape[0] - 1
+        self.n = ab.shape[1]
+
+    @classmethod
+    def from_jacobian(cls, A, n: int | None = None) -> "BandedInformation":
+        """The normal matrix of the sparse Jacobian ``A`` (its first ``n`` columns:
+        all by default), without a dense or a second sparse copy of ``H``."""
+        A = sp.csr_matrix(A)
+        n = A.shape[1] if n is None else int(n)
+        if n < A.shape[1]:
+            A = A[:, :n]
+        u = bandwidth(A)
+        H = (A.T @ A).tocoo()
+        del A
+        upper = H.row <= H.col
+        ab = np.zeros((u + 1, n))
+        # (A^T A has no duplicate entries: each (i, j) is one sum)
+        ab[u + H.row[upper] - H.col[upper], H.col[upper]] = H.data[upper]
+        return cls(ab)
+
+    def diagonal(self) -> np.ndarray:
+        return self.ab[self.u].copy()
+
+    def toarray(self) -> np.ndarray:
+        """Dense ``H`` (for tests)."""
+        H = np.zeros((self.n, self.n))
+        for k in range(self.u + 1):
+            d = self.u - k
+            idx = np.arange(d, self.n)
+            H[idx - d, idx] = self.ab[k, d:]
+            H[idx, idx - d] = self.ab[k, d:]
+        return H
+
+    def solve_damped(self, damping, rhs) -> np.ndarray:
+        """``(H + diag(damping))^{-1} rhs`` by a banded Cholesky.
+
+        Raises
+        ------
+        numpy.linalg.LinAlgError
+            The damped matrix is not positive definite.
+        """
+        ab = self.ab.copy()
+        ab[self.u] += damping
+        return sla.solveh_banded(ab, rhs, overwrite_ab=True, check_finite=False)
+
+    def cholesky(self) -> "BandedCholesky":
+        """The factor of ``H`` scaled to unit diagonal (module doc).
+
+        Raises
+        ------
+        SingularInformation
+            A zero, non-finite or singular pivot (its column in ``index``).
+        """
+        d = self.ab[self.u]
+        bad = ~np.isfinite(d) | (d <= 0)
+        if bad.any():
+            raise SingularInformation(int(np.argmax(bad)), "zero or non-finite information")
+        if not np.all(np.isfinite(self.ab)):
+            raise SingularInformation(int(np.argmax(~np.isfinite(self.ab).all(axis=0))), "non-finite information")
+        scale = 1.0 / np.sqrt(d)
+        ab = self.ab.copy()
+        for k in range(self.u + 1):
+            off = self.u - k  # row k holds H[j - off, j]
+            ab[k, off:] *= scale[:self.n - off] * scale[off:]
+        try:
+            cb = sla.cholesky_banded(ab, overwrite_ab=True, lower=False, check_finite=False)
+        except np.linalg.LinAlgError as exc:
+            m = re.search(r"(\d+)", str(exc))
+            raise SingularInformation(int(m.group(1)) - 1 if m else 0, "not positive definite") from None
+        pivots = cb[self.u]
+        if pivots.min() < SINGULAR_PIVOT:
+            raise SingularInformation(int(np.argmin(pivots)), "singular to working precision")
+        return BandedCholesky(cb, scale)
+
+
+class BandedCholesky:
+    """``D^{-1/2} H D^{-1/2} = U^T U`` with ``U`` in upper band storage.
+
+    Parameters
+    ----------
+    cb : ndarray, shape (u + 1, n)
+        ``U`` as LAPACK ``pbtrf`` leaves it.
+    scale : ndarray, shape (n,)
+        ``D^{-1/2}``.
+    """
+
+    def __init__(self, cb: np.ndarray, scale: np.ndarray):
+        self.cb = cb
+        self.scale = scale
+        self.u = cb.shape[0] - 1
+        self.n = cb.shape[1]
+
+    def solve(self, rhs) -> np.ndarray:
+        """``H^{-1} rhs`` (``rhs`` of shape (n,) or (n, k))."""
+        rhs = np.asarray(rhs, dtype=float)
+        s = self.scale if rhs.ndim == 1 else self.scale[:, None]
+        return s * sla.cho_solve_banded((self.cb, False), s * rhs, check_finite=False)
+
+    def _dense_rows(self, i0: int, i1: int, j1: int) -> np.ndarray:
+        """Dense ``U[i0:i1, i0:j1]`` read from the band."""
+        ii = np.arange(i0, i1)[:, None]
+        jj = np.arange(i0, j1)[None, :]
+        d = jj - ii
+        inside = (d >= 0) & (d <= self.u)
+        out = np.zeros((i1 - i0, j1 - i0))
+        rows, cols = np.broadcast_to(ii, d.shape)[inside], np.broadcast_to(jj, d.shape)[inside]
+        out[inside] = self.cb[self.u + rows - cols, cols]
+        return out
+
+    def windows(self, block: int):
+        """Dense windows of ``H^{-1}`` from the end of the track to its start (module doc).
+
+        Parameters
+        ----------
+        block : int
+            Rows per step, ``c`` (a multiple of the state size keeps each
+            state's block within one step's rows).
+
+        Yields
+        ------
+        start : int
+            First index of the window.
+        rows : int
+            ``c`` (fewer at the end): the window's first ``rows`` indices
+            are this step's new rows.
+        sigma : ndarray, shape (rows + k, rows + k)
+            ``H^{-1}`` over ``[start, start + rows + k)``, ``k = min(u, n - start - rows)``;
+            valid until the next step.
+        """
+        n, u = self.n, self.u
+        block = max(1, int(block))
+        starts = list(range(0, n, block))
+        window = np.zeros((0, 0))
+        for i0 in reversed(starts):
+            i1 = min(i0 + block, n)
+            j1 = min(i1 + u, n)
+            c, k = i1 - i0, j1 - i1
+            U = self._dense_rows(i0, i1, j1)
+            U_II, U_IK = U[:, :c], U[:, c:]
+            sigma_KK = window[:k, :k]
+            X = sla.solve_triangular(U_II, U_IK @ sigma_KK, check_finite=False) if k else np.zeros((c, 0))
+            T = sla.solve_triangular(U_II, np.eye(c), trans="T", check_finite=False)
+            sigma_II = sla.solve_triangular(U_II, T + U_IK @ X.T, check_finite=False)
+            sigma_II = 0.5 * (sigma_II + sigma_II.T)
+            new = np.empty((c + k, c + k))
+            new[:c, :c] = sigma_II
+            new[:c, c:] = -X
+            new[c:, :c] = -X.T
+            new[c:, c:] = sigma_KK
+            window = new
+            s = self.scale[i0:j1]
+            yield i0, c, window * s[:, None] * s[None, :]
+
+    def diagonal_blocks(self, size: int, blocks=None) -> np.ndarray:
+        """Diagonal blocks ``H^{-1}[k size:(k + 1) size]`` (all ``n // size`` by default).
+
+        Returns
+        -------
+        ndarray, shape (len(blocks), size, size)
+        """
+        nb = self.n // size
+        blocks = np.arange(nb) if blocks is None else np.asarray(blocks, dtype=int)
+        where = {}
+        for j, k in enumerate(blocks):
+            where.setdefault(int(k), []).append(j)
+        out = np.empty((len(blocks), size, size))
+        step = size * max(1, -(-self.u // size))
+        first = int(blocks.min()) if len(blocks) else nb
+        for start, rows, sigma in self.windows(step):
+            for k in range(start // size, (start + rows) // size):
+                for j in where.get(k, ()):
+                    o = k * size - start
+                    out[j] = sigma[o:o + size, o:o + size]
+            if start <= first * size:
+                break  # the sweep runs from the end: the earlier blocks are not asked for
+        return out
