@@ -81,11 +81,13 @@ class SingularInformation(np.linalg.LinAlgError):
     ----------
     index : int
         Flat column where the factorisation failed (``index // (2 d)`` is the state).
+    why : str
     """
 
     def __init__(self, index: int, why: str):
         super().__init__(f"{why} at column {index}")
         self.index = int(index)
+        self.why = why
 
 
 def bandwidth(A) -> int:

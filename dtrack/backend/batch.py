@@ -412,12 +412,15 @@ def block_tridiagonal_marginals(diag, upper, n: int | None = None, keep=None):
     """Diagonal blocks of the inverse of a symmetric positive definite
     block-tridiagonal matrix, by Cholesky (a failed one says where).
 
-    Forward: ``D_0 = A_0``, ``D_i = A_i - B_{i-1}^T D_{i-1}^{-1} B_{i-1}``;
-    backward: ``S_{N-1} = D_{N-1}^{-1}``, ``S_i = D_i^{-1} + W_i S_{i+1}
-    W_i^T`` with ``W_i = D_i^{-1} B_i`` (the RTS smoother's recursion in
-    information form; :func:`dtrack.backend.bound.block_tridiagonal_inverse_diagonal`
-    is the same with LU inverses, for the bound's stacks).  Memory: the
-    ``D_i^{-1}`` and ``W_i``; the ``S_i`` are handed to ``keep`` one at a time.
+    The matrix is laid into band storage at its actual bandwidth ``u`` (the
+    largest distance of a nonzero from the diagonal: a track's information
+    tiled in blocks of ``2 span`` states has a band of ``span + 1`` states,
+    far inside the blocks), factored and swept backward by
+    :mod:`dtrack.backend.banded` (Takahashi's equations), a window of
+    ``S + u`` indices at a time.  Memory: the band, ``(u + 1) N S`` numbers
+    (the sweep of ``D_i^{-1}``, ``W_i = D_i^{-1} B_i`` it replaces kept
+    ``2 N S^2``); the ``S_i`` are handed to ``keep`` one at a time.  The
+    blocks are read twice (the band, then its entries).
 
     Parameters
     ----------
@@ -432,7 +435,8 @@ def block_tridiagonal_marginals(diag, upper, n: int | None = None, keep=None):
     Raises
     ------
     numpy.linalg.LinAlgError
-        A pivot block is not positive definite or not finite (``"... block i"``).
+        The matrix is not positive definite, not finite or singular to
+        working precision (``"... block i"``: where the factorisation failed).
     """
     if not callable(diag):
         arrays = (diag, upper)
@@ -444,40 +448,34 @@ def block_tridiagonal_marginals(diag, upper, n: int | None = None, keep=None):
 
         def keep(i, cov):
             collected[i] = cov
-    first = np.asarray(diag(0), dtype=float)
-    size = first.shape[0]
-    eye = np.eye(size)
-    d_inv = np.empty((n, size, size))
-    w = np.empty((max(n - 1, 0), size, size))
-    current = first
+    size = np.asarray(diag(0)).shape[0]
+    # the band: the farthest nonzero (or non-finite entry) from the diagonal
+    u = 0
     for i in range(n):
-        if not np.all(np.isfinite(current)):
-            raise np.linalg.LinAlgError(f"non-finite pivot at block {i}")
-        # scale to unit diagonal: a pivot that is singular to working precision fails here
-        scale = np.sqrt(np.abs(np.diag(current)))
-        if np.any(scale <= 0):
-            raise np.linalg.LinAlgError(f"zero information at block {i}")
-        try:
-            chol = np.linalg.cholesky(current / scale[:, None] / scale[None, :])
-        except np.linalg.LinAlgError:
-            raise np.linalg.LinAlgError(f"not positive definite at block {i}") from None
-        if np.min(np.diag(chol)) < 1e-7:
-            raise np.linalg.LinAlgError(f"singular to working precision at block {i}")
-        li = np.linalg.solve(chol, eye)
-        d_inv[i] = (li.T @ li) / scale[:, None] / scale[None, :]
+        r, c = np.nonzero(np.asarray(diag(i)))
+        u = max(u, int((c - r).max(initial=0)))
         if i < n - 1:
-            b = upper(i)
-            w[i] = d_inv[i] @ b
-            current = diag(i + 1) - b.T @ w[i]
-            current = 0.5 * (current + current.T)
-    cov = d_inv[-1]
-    for i in range(n - 1, -1, -1):
-        if i < n - 1:
-            cov = d_inv[i] + w[i] @ cov @ w[i].T
-            cov = 0.5 * (cov + cov.T)
+            r, c = np.nonzero(np.asarray(upper(i)))
+            u = max(u, int((size + c - r).max(initial=0)))
+    rr, cc = np.nonzero(np.triu(np.ones((size, size), dtype=bool)) & (np.subtract.outer(
+        np.arange(size), np.arange(size)) >= -u))
+    ur, uc = np.nonzero(np.add.outer(-np.arange(size), np.arange(size)) + size <= u)
+    ab = np.zeros((u + 1, n * size))
+    for i in range(n):
+        o = i * size
+        ab[u + rr - cc, o + cc] = np.asarray(diag(i), dtype=float)[rr, cc]
+        if i < n - 1 and len(ur):
+            ab[u + ur - uc - size, o + size + uc] = np.asarray(upper(i), dtype=float)[ur, uc]
+    try:
+        chol = BandedInformation(ab).cholesky()
+    except SingularInformation as exc:
+        raise np.linalg.LinAlgError(f"{exc.why} at block {exc.index // size}") from None
+    del ab
+    for start, _, sigma in chol.windows(size):
+        cov = sigma[:size, :size]
         if not np.all(np.isfinite(cov)):
-            raise np.linalg.LinAlgError(f"non-finite covariance at block {i}")
-        keep(i, cov)
+            raise np.linalg.LinAlgError(f"non-finite covariance at block {start // size}")
+        keep(start // size, cov.copy())
     return None if collected is None else np.array(collected)
 
 
