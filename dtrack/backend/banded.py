@@ -74,6 +74,10 @@ def single_threaded_blas(fn):
     return wrapper
 
 
+#: Rows of ``H`` laid into the band at a time (:meth:`BandedInformation.from_jacobian`).
+_CHUNK_ROWS = 1 << 14
+
+
 class SingularInformation(np.linalg.LinAlgError):
     """The information matrix is not positive definite (to working precision).
 
@@ -126,12 +130,18 @@ class BandedInformation:
         if n < A.shape[1]:
             A = A[:, :n]
         u = bandwidth(A)
-        H = (A.T @ A).tocoo()
+        H = (A.T @ A).tocsr()
         del A
-        upper = H.row <= H.col
         ab = np.zeros((u + 1, n))
-        # (A^T A has no duplicate entries: each (i, j) is one sum)
-        ab[u + H.row[upper] - H.col[upper], H.col[upper]] = H.data[upper]
+        # (A^T A has no duplicate entries: each (i, j) is one sum); rows in
+        # chunks, so the index arrays stay small beside the band
+        for r0 in range(0, n, _CHUNK_ROWS):
+            r1 = min(r0 + _CHUNK_ROWS, n)
+            lo, hi = H.indptr[r0], H.indptr[r1]
+            row = np.repeat(np.arange(r0, r1), np.diff(H.indptr[r0:r1 + 1]))
+            col = H.indices[lo:hi]
+            upper = row <= col
+            ab[u + row[upper] - col[upper], col[upper]] = H.data[lo:hi][upper]
         return cls(ab)
 
     def diagonal(self) -> np.ndarray:
@@ -159,8 +169,9 @@ class BandedInformation:
         ab[self.u] += damping
         return sla.solveh_banded(ab, rhs, overwrite_ab=True, check_finite=False)
 
-    def cholesky(self) -> "BandedCholesky":
-        """The factor of ``H`` scaled to unit diagonal (module doc).
+    def cholesky(self, overwrite: bool = False) -> "BandedCholesky":
+        """The factor of ``H`` scaled to unit diagonal (module doc); with
+        ``overwrite`` in this object's storage (no copy: it holds the factor after).
 
         Raises
         ------
@@ -174,7 +185,7 @@ class BandedInformation:
         if not np.all(np.isfinite(self.ab)):
             raise SingularInformation(int(np.argmax(~np.isfinite(self.ab).all(axis=0))), "non-finite information")
         scale = 1.0 / np.sqrt(d)
-        ab = self.ab.copy()
+        ab = self.ab if overwrite else self.ab.copy()
         for k in range(self.u + 1):
             off = self.u - k  # row k holds H[j - off, j]
             ab[k, off:] *= scale[:self.n - off] * scale[off:]

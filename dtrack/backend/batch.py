@@ -364,7 +364,7 @@ def marginal_covariances(problem: Problem, x, *, priors=(), states=None, with_cl
     H = BandedInformation.from_jacobian(A, nx)
     del A
     try:
-        chol = H.cholesky()
+        chol = H.cholesky(overwrite=True)
     except SingularInformation as exc:
         k = min(exc.index // s, n - 1)
         t_fail = float(problem.grid.t0_s + k * problem.grid.step_s)
@@ -467,7 +467,7 @@ def block_tridiagonal_marginals(diag, upper, n: int | None = None, keep=None):
         if i < n - 1 and len(ur):
             ab[u + ur - uc - size, o + size + uc] = np.asarray(upper(i), dtype=float)[ur, uc]
     try:
-        chol = BandedInformation(ab).cholesky()
+        chol = BandedInformation(ab).cholesky(overwrite=True)
     except SingularInformation as exc:
         raise np.linalg.LinAlgError(f"{exc.why} at block {exc.index // size}") from None
     del ab
