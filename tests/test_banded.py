@@ -1,0 +1,124 @@
+"""The banded information (dtrack.backend.banded) against dense linear algebra and a sparse LU.
+
+Independent references: ``numpy.linalg`` on the dense matrix, SciPy's SuperLU
+on the sparse one (the solver the LM used before), and GTSAM's marginals
+(tests/test_backend_reliability.py)."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+import dtrack.backend.banded as banded
+from dtrack.backend.banded import BandedInformation, SingularInformation, bandwidth
+from dtrack.backend.batch import block_tridiagonal_marginals
+from dtrack.backend.config import BackendConfig
+from dtrack.backend.graph import build_problem
+from dtrack.sim import DopplerSimConfig, Scenario, simulate_dopplers
+
+
+def _banded_jacobian(rng, n, u, rows_per_column=2, nnz=5):
+    """Random sparse rows, each within ``u + 1`` consecutive columns (scales over four
+    decades), plus a weak diagonal."""
+    m = rows_per_column * n
+    first = rng.integers(0, n - u, m)
+    cols = first[:, None] + np.argsort(rng.random((m, u + 1)), axis=1)[:, :nnz]
+    vals = rng.normal(size=(m, nnz)) * 10.0 ** rng.uniform(-2, 2, (m, 1))
+    A = sp.csr_matrix((vals.ravel(), (np.repeat(np.arange(m), nnz), cols.ravel())), shape=(m, n))
+    return sp.vstack([A, 0.1 * sp.identity(n)]).tocsr()
+
+
+@pytest.mark.parametrize("n,u,block", [(120, 17, 8), (61, 5, 1), (40, 39, 6)])
+def test_band_solve_and_inverse_windows_equal_dense(n, u, block, monkeypatch):
+    monkeypatch.setattr(banded, "_CHUNK_ROWS", 7)  # the band filled in several chunks
+    rng = np.random.default_rng([n, u])
+    A = _banded_jacobian(rng, n, u)
+    H = (A.T @ A).toarray()
+    info = BandedInformation.from_jacobian(A)
+    assert info.u == bandwidth(A) <= u
+    np.testing.assert_array_equal(info.toarray(), H)
+    damping = rng.uniform(0, 1, n)
+    rhs = rng.normal(size=(n, 3))
+    np.testing.assert_allclose(info.solve_damped(damping, rhs), np.linalg.solve(H + np.diag(damping), rhs),
+                               rtol=1e-9, atol=1e-12)
+    chol = info.cholesky()
+    inv = np.linalg.inv(H)
+    np.testing.assert_allclose(chol.solve(rhs[:, 0]), inv @ rhs[:, 0], rtol=1e-8, atol=1e-10 * np.abs(inv).max())
+    seen = np.zeros(n, dtype=bool)
+    for start, rows, sigma in chol.windows(block):
+        w = sigma.shape[0]
+        np.testing.assert_allclose(sigma, inv[start:start + w, start:start + w], rtol=1e-8,
+                                   atol=1e-12 * np.abs(inv).max())
+        seen[start:start + rows] = True
+    assert seen.all()
+    for size in (1, block):
+        blocks = chol.diagonal_blocks(size)
+        ref = np.array([inv[k * size:(k + 1) * size, k * size:(k + 1) * size] for k in range(n // size)])
+        np.testing.assert_allclose(blocks, ref, rtol=1e-8, atol=1e-12 * np.abs(inv).max())
+    # a few blocks, asked in any order
+    some = [n // block - 1, 0, 2]
+    np.testing.assert_allclose(chol.diagonal_blocks(block, some),
+                               [inv[k * block:(k + 1) * block, k * block:(k + 1) * block] for k in some],
+                               rtol=1e-8, atol=1e-12 * np.abs(inv).max())
+
+
+def test_singular_information_says_where():
+    """A column no row reaches, and two columns that only ever appear together: the
+    factorisation fails at them (their index), not somewhere else or silently."""
+    rng = np.random.default_rng(3)
+    A = _banded_jacobian(rng, 80, 9).tolil()
+    A[:, 50] = 0.0
+    with pytest.raises(SingularInformation) as exc:
+        BandedInformation.from_jacobian(A.tocsr()).cholesky()
+    assert exc.value.index == 50
+    B = _banded_jacobian(rng, 80, 9).toarray()
+    B[:, 31] = B[:, 30]  # the data see only their sum
+    with pytest.raises(SingularInformation) as exc:
+        BandedInformation.from_jacobian(sp.csr_matrix(B)).cholesky()
+    assert exc.value.index == 31
+    C = _banded_jacobian(rng, 80, 9).toarray()
+    C[3, 12] = np.nan
+    with pytest.raises(SingularInformation):
+        BandedInformation.from_jacobian(sp.csr_matrix(C)).cholesky()
+
+
+def test_block_tridiagonal_marginals_equal_the_dense_inverse():
+    """Blocks wider than the band (as the leverages' tilings give them): the diagonal blocks
+    of the inverse, read at the band's width."""
+    rng = np.random.default_rng(5)
+    n_blocks, size = 9, 8
+    A = _banded_jacobian(rng, n_blocks * size, 5)
+    H = (A.T @ A).toarray()
+    diag = np.stack([H[i * size:(i + 1) * size, i * size:(i + 1) * size] for i in range(n_blocks)])
+    upper = np.stack([H[i * size:(i + 1) * size, (i + 1) * size:(i + 2) * size] for i in range(n_blocks - 1)])
+    inv = np.linalg.inv(H)
+    ref = np.stack([inv[i * size:(i + 1) * size, i * size:(i + 1) * size] for i in range(n_blocks)])
+    np.testing.assert_allclose(block_tridiagonal_marginals(diag, upper), ref, rtol=1e-8,
+                               atol=1e-12 * np.abs(ref).max())
+    got = {}
+    block_tridiagonal_marginals(lambda i: diag[i], lambda i: upper[i], n_blocks, lambda i, c: got.setdefault(i, c))
+    assert sorted(got) == list(range(n_blocks))
+    np.testing.assert_allclose(np.stack([got[i] for i in range(n_blocks)]), ref, rtol=1e-8,
+                               atol=1e-12 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("grid_offsets_s", [(), (0.0, 0.013, 0.029, 0.041)])
+def test_lm_step_equals_the_sparse_lu(grid_offsets_s):
+    """On a four-receiver case (aligned, and receivers on their own instant grids: window
+    ends off the states), the damped step of the banded Cholesky is SuperLU's to rounding."""
+    s, f, rng = Scenario("L", "four-receivers", 2).build()
+    meas, _, _ = simulate_dopplers(s, f, rng, DopplerSimConfig(grid_offsets_s=grid_offsets_s))
+    meas = meas.select(meas.t_s <= 6.0)
+    pr = build_problem(s, meas, BackendConfig(robust="huber"))
+    t = pr.grid.t_s
+    x = np.column_stack([f.position_at(t)[:, :2], f.velocity_at(t)[:, :2]])
+    x = x + np.random.default_rng(0).normal(0, [3.0, 3.0, 0.5, 0.5], x.shape)
+    A, b, _ = pr.linearize(x)
+    H = (A.T @ A).tocsc()
+    g = A.T @ b
+    info = BandedInformation.from_jacobian(A)
+    for lam in (1e-6, 1e-2, 10.0):
+        damping = lam * (H.diagonal() + 1e-9)
+        ref = spla.splu(H + sp.diags(damping, format="csc"), permc_spec="COLAMD").solve(-g)
+        np.testing.assert_allclose(info.solve_damped(damping, -g), ref, rtol=1e-7,
+                                   atol=1e-9 * np.abs(ref).max())
