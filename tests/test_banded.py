@@ -82,12 +82,17 @@ def test_singular_information_says_where():
         BandedInformation.from_jacobian(sp.csr_matrix(C)).cholesky()
 
 
-def test_block_tridiagonal_marginals_equal_the_dense_inverse():
+@pytest.mark.parametrize("widening", [False, True])
+def test_block_tridiagonal_marginals_equal_the_dense_inverse(widening):
     """Blocks wider than the band (as the leverages' tilings give them): the diagonal blocks
-    of the inverse, read at the band's width."""
+    of the inverse, read at the band's width (also where the band widens along the track)."""
     rng = np.random.default_rng(5)
     n_blocks, size = 9, 8
     A = _banded_jacobian(rng, n_blocks * size, 5)
+    if widening:
+        half = n_blocks * size // 2
+        A = sp.vstack([sp.hstack([_banded_jacobian(rng, half, 2), sp.csr_matrix((3 * half, half))]),
+                       sp.hstack([sp.csr_matrix((3 * half, half)), _banded_jacobian(rng, half, 7)])]).tocsr()
     H = (A.T @ A).toarray()
     diag = np.stack([H[i * size:(i + 1) * size, i * size:(i + 1) * size] for i in range(n_blocks)])
     upper = np.stack([H[i * size:(i + 1) * size, (i + 1) * size:(i + 2) * size] for i in range(n_blocks - 1)])

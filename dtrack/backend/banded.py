@@ -51,25 +51,41 @@ import re
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 #: A unit-diagonal Cholesky pivot below this is singular to working precision
 #: (the same threshold as the block sweep of :mod:`dtrack.backend.batch`).
 SINGULAR_PIVOT = 1e-7
 
 
-def single_threaded_blas(fn):
-    """Run ``fn`` with one BLAS thread.
+_controller = None
 
-    Its linear algebra is many small blocks; multi-threaded OpenBLAS spends
-    more time waking and spinning threads than computing (docs/evaluation.md
-    has the measurement; on the 25 s four-receiver batch of docs/backend.md
-    the block sweeps took 4.5 s with two threads on a busy machine and 0.25 s
-    with one).
+
+def one_blas_thread():
+    """A context in which BLAS and LAPACK run on one thread.
+
+    The linear algebra here is many small blocks and narrow bands;
+    multi-threaded OpenBLAS spends more time waking and spinning threads
+    than computing, catastrophically on a busy machine: on the 30-minute
+    flight's final smoothing (36 000 states, load 11) a banded Cholesky
+    took 2.1 s with two threads and milliseconds with one; the block sweeps
+    of the 25 s four-receiver batch 4.5 s against 0.25 s (docs/evaluation.md
+    has an earlier measurement).  One ``threadpoolctl`` controller, made at
+    the first use (NumPy's and SciPy's OpenBLAS are loaded by then), makes
+    entering it cheap (about 40 us; a fresh ``threadpool_limits`` looks the
+    libraries up again, about 1-2 ms).
     """
+    global _controller
+    if _controller is None:
+        _controller = ThreadpoolController()
+    return _controller.limit(limits=1, user_api="blas")
+
+
+def single_threaded_blas(fn):
+    """Run ``fn`` inside :func:`one_blas_thread`."""
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
-        with threadpool_limits(limits=1, user_api="blas"):
+        with one_blas_thread():
             return fn(*args, **kwargs)
     return wrapper
 
@@ -167,7 +183,8 @@ class BandedInformation:
         """
         ab = self.ab.copy()
         ab[self.u] += damping
-        return sla.solveh_banded(ab, rhs, overwrite_ab=True, check_finite=False)
+        with one_blas_thread():
+            return sla.solveh_banded(ab, rhs, overwrite_ab=True, check_finite=False)
 
     def cholesky(self, overwrite: bool = False) -> "BandedCholesky":
         """The factor of ``H`` scaled to unit diagonal (module doc); with
@@ -190,7 +207,8 @@ class BandedInformation:
             off = self.u - k  # row k holds H[j - off, j]
             ab[k, off:] *= scale[:self.n - off] * scale[off:]
         try:
-            cb = sla.cholesky_banded(ab, overwrite_ab=True, lower=False, check_finite=False)
+            with one_blas_thread():
+                cb = sla.cholesky_banded(ab, overwrite_ab=True, lower=False, check_finite=False)
         except np.linalg.LinAlgError as exc:
             m = re.search(r"(\d+)", str(exc))
             raise SingularInformation(int(m.group(1)) - 1 if m else 0, "not positive definite") from None
@@ -221,7 +239,8 @@ class BandedCholesky:
         """``H^{-1} rhs`` (``rhs`` of shape (n,) or (n, k))."""
         rhs = np.asarray(rhs, dtype=float)
         s = self.scale if rhs.ndim == 1 else self.scale[:, None]
-        return s * sla.cho_solve_banded((self.cb, False), s * rhs, check_finite=False)
+        with one_blas_thread():
+            return s * sla.cho_solve_banded((self.cb, False), s * rhs, check_finite=False)
 
     def _dense_rows(self, i0: int, i1: int, j1: int) -> np.ndarray:
         """Dense ``U[i0:i1, i0:j1]`` read from the band."""
@@ -265,9 +284,10 @@ class BandedCholesky:
             U = self._dense_rows(i0, i1, j1)
             U_II, U_IK = U[:, :c], U[:, c:]
             sigma_KK = window[:k, :k]
-            X = sla.solve_triangular(U_II, U_IK @ sigma_KK, check_finite=False) if k else np.zeros((c, 0))
-            T = sla.solve_triangular(U_II, np.eye(c), trans="T", check_finite=False)
-            sigma_II = sla.solve_triangular(U_II, T + U_IK @ X.T, check_finite=False)
+            with one_blas_thread():
+                X = sla.solve_triangular(U_II, U_IK @ sigma_KK, check_finite=False) if k else np.zeros((c, 0))
+                T = sla.solve_triangular(U_II, np.eye(c), trans="T", check_finite=False)
+                sigma_II = sla.solve_triangular(U_II, T + U_IK @ X.T, check_finite=False)
             sigma_II = 0.5 * (sigma_II + sigma_II.T)
             new = np.empty((c + k, c + k))
             new[:c, :c] = sigma_II

@@ -419,8 +419,8 @@ def block_tridiagonal_marginals(diag, upper, n: int | None = None, keep=None):
     :mod:`dtrack.backend.banded` (Takahashi's equations), a window of
     ``S + u`` indices at a time.  Memory: the band, ``(u + 1) N S`` numbers
     (the sweep of ``D_i^{-1}``, ``W_i = D_i^{-1} B_i`` it replaces kept
-    ``2 N S^2``); the ``S_i`` are handed to ``keep`` one at a time.  The
-    blocks are read twice (the band, then its entries).
+    ``2 N S^2``); the ``S_i`` are handed to ``keep`` one at a time.  Each
+    block is read once.
 
     Parameters
     ----------
@@ -449,23 +449,29 @@ def block_tridiagonal_marginals(diag, upper, n: int | None = None, keep=None):
         def keep(i, cov):
             collected[i] = cov
     size = np.asarray(diag(0)).shape[0]
-    # the band: the farthest nonzero (or non-finite entry) from the diagonal
-    u = 0
+    tri = np.subtract.outer(np.arange(size), np.arange(size))  # r - c
+    u, ab = -1, None
     for i in range(n):
-        r, c = np.nonzero(np.asarray(diag(i)))
-        u = max(u, int((c - r).max(initial=0)))
-        if i < n - 1:
-            r, c = np.nonzero(np.asarray(upper(i)))
-            u = max(u, int((size + c - r).max(initial=0)))
-    rr, cc = np.nonzero(np.triu(np.ones((size, size), dtype=bool)) & (np.subtract.outer(
-        np.arange(size), np.arange(size)) >= -u))
-    ur, uc = np.nonzero(np.add.outer(-np.arange(size), np.arange(size)) + size <= u)
-    ab = np.zeros((u + 1, n * size))
-    for i in range(n):
+        # one pass: the band is the farthest nonzero (or non-finite entry) from the
+        # diagonal so far, widened (the rows shifted) when a later block reaches further
+        D = np.asarray(diag(i), dtype=float)
+        B = np.asarray(upper(i), dtype=float) if i < n - 1 else None
+        r, c = np.nonzero(D)
+        need = int((c - r).max(initial=0))
+        if B is not None:
+            r, c = np.nonzero(B)
+            need = max(need, int((size + c - r).max(initial=0)))
+        if need > u:
+            wider = np.zeros((need + 1, n * size))
+            if ab is not None:
+                wider[need - u:] = ab
+            ab, u = wider, need
+            rr, cc = np.nonzero((tri <= 0) & (tri >= -u))
+            ur, uc = np.nonzero(size - tri <= u)
         o = i * size
-        ab[u + rr - cc, o + cc] = np.asarray(diag(i), dtype=float)[rr, cc]
-        if i < n - 1 and len(ur):
-            ab[u + ur - uc - size, o + size + uc] = np.asarray(upper(i), dtype=float)[ur, uc]
+        ab[u + rr - cc, o + cc] = D[rr, cc]
+        if B is not None and len(ur):
+            ab[u + ur - uc - size, o + size + uc] = B[ur, uc]
     try:
         chol = BandedInformation(ab).cholesky(overwrite=True)
     except SingularInformation as exc:
