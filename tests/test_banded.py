@@ -21,6 +21,7 @@ def _banded_jacobian(rng, n, u, rows_per_column=2, nnz=5):
     """Random sparse rows, each within ``u + 1`` consecutive columns (scales over four
     decades), plus a weak diagonal."""
     m = rows_per_column * n
+    nnz = min(nnz, u + 1)
     first = rng.integers(0, n - u, m)
     cols = first[:, None] + np.argsort(rng.random((m, u + 1)), axis=1)[:, :nnz]
     vals = rng.normal(size=(m, nnz)) * 10.0 ** rng.uniform(-2, 2, (m, 1))
