@@ -31,13 +31,14 @@ def _banded_jacobian(rng, n, u, rows_per_column=2, nnz=5):
 
 @pytest.mark.parametrize("n,u,block", [(120, 17, 8), (61, 5, 1), (40, 39, 6)])
 def test_band_solve_and_inverse_windows_equal_dense(n, u, block, monkeypatch):
-    monkeypatch.setattr(banded, "_CHUNK_ROWS", 7)  # the band filled in several chunks
+    monkeypatch.setattr(banded, "_CHUNK_ROWS", 7)  # the band summed over several chunks
     rng = np.random.default_rng([n, u])
     A = _banded_jacobian(rng, n, u)
     H = (A.T @ A).toarray()
     info = BandedInformation.from_jacobian(A)
     assert info.u == bandwidth(A) <= u
-    np.testing.assert_array_equal(info.toarray(), H)
+    # (summed over chunks of rows: the same sums in another order)
+    np.testing.assert_allclose(info.toarray(), H, rtol=1e-13, atol=1e-13 * np.abs(H).max())
     damping = rng.uniform(0, 1, n)
     rhs = rng.normal(size=(n, 3))
     np.testing.assert_allclose(info.solve_damped(damping, rhs), np.linalg.solve(H + np.diag(damping), rhs),

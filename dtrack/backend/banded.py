@@ -90,7 +90,7 @@ def single_threaded_blas(fn):
     return wrapper
 
 
-#: Rows of ``H`` laid into the band at a time (:meth:`BandedInformation.from_jacobian`).
+#: Rows of ``A`` summed into the band at a time (:meth:`BandedInformation.from_jacobian`).
 _CHUNK_ROWS = 1 << 14
 
 
@@ -140,24 +140,21 @@ class BandedInformation:
     @classmethod
     def from_jacobian(cls, A, n: int | None = None) -> "BandedInformation":
         """The normal matrix of the sparse Jacobian ``A`` (its first ``n`` columns:
-        all by default), without a dense or a second sparse copy of ``H``."""
+        all by default), summed into the band over chunks of rows, so no copy of
+        ``A`` and no sparse ``H`` of the whole track is made."""
         A = sp.csr_matrix(A)
         n = A.shape[1] if n is None else int(n)
-        if n < A.shape[1]:
-            A = A[:, :n]
-        u = bandwidth(A)
-        H = (A.T @ A).tocsr()
-        del A
+        u = bandwidth(A[:, :n] if n < A.shape[1] else A)
         ab = np.zeros((u + 1, n))
-        # (A^T A has no duplicate entries: each (i, j) is one sum); rows in
-        # chunks, so the index arrays stay small beside the band
-        for r0 in range(0, n, _CHUNK_ROWS):
-            r1 = min(r0 + _CHUNK_ROWS, n)
-            lo, hi = H.indptr[r0], H.indptr[r1]
-            row = np.repeat(np.arange(r0, r1), np.diff(H.indptr[r0:r1 + 1]))
-            col = H.indices[lo:hi]
-            upper = row <= col
-            ab[u + row[upper] - col[upper], col[upper]] = H.data[lo:hi][upper]
+        for r0 in range(0, A.shape[0], _CHUNK_ROWS):
+            part = A[r0:r0 + _CHUNK_ROWS]
+            if n < A.shape[1]:
+                part = part[:, :n]
+            Hc = (part.T @ part).tocoo()
+            Hc.sum_duplicates()
+            upper = Hc.row <= Hc.col
+            # (each (i, j) once per chunk, so a plain fancy-index sum adds every entry)
+            ab[u + Hc.row[upper] - Hc.col[upper], Hc.col[upper]] += Hc.data[upper]
         return cls(ab)
 
     def diagonal(self) -> np.ndarray:

@@ -130,6 +130,7 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
                 accepted = True
                 break
             lam *= 10
+        del system  # the next linearisation's band replaces it (one band alive at a time)
         if not accepted:
             converged = True  # no descent direction left at any damping: a minimum
             break
