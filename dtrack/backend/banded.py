@@ -51,6 +51,7 @@ import re
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
+from scipy.linalg.lapack import dtrtri
 from threadpoolctl import ThreadpoolController
 
 #: A unit-diagonal Cholesky pivot below this is singular to working precision
@@ -231,6 +232,7 @@ class BandedCholesky:
         self.scale = scale
         self.u = cb.shape[0] - 1
         self.n = cb.shape[1]
+        self._patterns = {}  # (rows, columns) -> where a dense block's entries lie in the band
 
     def solve(self, rhs) -> np.ndarray:
         """``H^{-1} rhs`` (``rhs`` of shape (n,) or (n, k))."""
@@ -241,13 +243,16 @@ class BandedCholesky:
 
     def _dense_rows(self, i0: int, i1: int, j1: int) -> np.ndarray:
         """Dense ``U[i0:i1, i0:j1]`` read from the band."""
-        ii = np.arange(i0, i1)[:, None]
-        jj = np.arange(i0, j1)[None, :]
-        d = jj - ii
-        inside = (d >= 0) & (d <= self.u)
-        out = np.zeros((i1 - i0, j1 - i0))
-        rows, cols = np.broadcast_to(ii, d.shape)[inside], np.broadcast_to(jj, d.shape)[inside]
-        out[inside] = self.cb[self.u + rows - cols, cols]
+        shape = (i1 - i0, j1 - i0)
+        pattern = self._patterns.get(shape)
+        if pattern is None:
+            ii, jj = np.indices(shape)
+            d = jj - ii
+            inside = (d >= 0) & (d <= self.u)
+            pattern = self._patterns[shape] = (inside, (self.u - d)[inside], jj[inside])
+        inside, band_row, col = pattern
+        out = np.zeros(shape)
+        out[inside] = self.cb[band_row, i0 + col]
         return out
 
     def windows(self, block: int):
@@ -282,9 +287,13 @@ class BandedCholesky:
             U_II, U_IK = U[:, :c], U[:, c:]
             sigma_KK = window[:k, :k]
             with one_blas_thread():
-                X = sla.solve_triangular(U_II, U_IK @ sigma_KK, check_finite=False) if k else np.zeros((c, 0))
-                T = sla.solve_triangular(U_II, np.eye(c), trans="T", check_finite=False)
-                sigma_II = sla.solve_triangular(U_II, T + U_IK @ X.T, check_finite=False)
+                # U_II^{-1} once (LAPACK trtri; U_II is of the unit-diagonal matrix, so
+                # its pivots are bounded below), then products only
+                U_inv, info = dtrtri(U_II, lower=0)
+                if info:
+                    raise SingularInformation(i0 + info - 1, "singular pivot")
+                X = U_inv @ (U_IK @ sigma_KK)
+                sigma_II = U_inv @ (U_inv.T + U_IK @ X.T)
             sigma_II = 0.5 * (sigma_II + sigma_II.T)
             new = np.empty((c + k, c + k))
             new[:c, :c] = sigma_II
