@@ -146,7 +146,7 @@ class BandedInformation:
         A = sp.csr_matrix(A)
         n = A.shape[1] if n is None else int(n)
         u = bandwidth(A[:, :n] if n < A.shape[1] else A)
-        ab = np.zeros((u + 1, n))
+        ab = np.zeros((u + 1, n), order="F")  # LAPACK's layout: no hidden copy in the factorisation
         for r0 in range(0, A.shape[0], _CHUNK_ROWS):
             part = A[r0:r0 + _CHUNK_ROWS]
             if n < A.shape[1]:
@@ -171,15 +171,16 @@ class BandedInformation:
             H[idx, idx - d] = self.ab[k, d:]
         return H
 
-    def solve_damped(self, damping, rhs) -> np.ndarray:
-        """``(H + diag(damping))^{-1} rhs`` by a banded Cholesky.
+    def solve_damped(self, damping, rhs, overwrite: bool = False) -> np.ndarray:
+        """``(H + diag(damping))^{-1} rhs`` by a banded Cholesky; with ``overwrite``
+        in this object's storage (no copy of the band: it holds the factor after).
 
         Raises
         ------
         numpy.linalg.LinAlgError
             The damped matrix is not positive definite.
         """
-        ab = self.ab.copy()
+        ab = self.ab if overwrite and self.ab.flags.f_contiguous else np.array(self.ab, order="F")
         ab[self.u] += damping
         with one_blas_thread():
             return sla.solveh_banded(ab, rhs, overwrite_ab=True, check_finite=False)
@@ -200,7 +201,7 @@ class BandedInformation:
         if not np.all(np.isfinite(self.ab)):
             raise SingularInformation(int(np.argmax(~np.isfinite(self.ab).all(axis=0))), "non-finite information")
         scale = 1.0 / np.sqrt(d)
-        ab = self.ab if overwrite else self.ab.copy()
+        ab = self.ab if overwrite and self.ab.flags.f_contiguous else np.array(self.ab, order="F")
         for k in range(self.u + 1):
             off = self.u - k  # row k holds H[j - off, j]
             ab[k, off:] *= scale[:self.n - off] * scale[off:]

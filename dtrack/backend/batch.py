@@ -113,7 +113,7 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
     for it in range(1, max_iterations + 1):
         system = _NormalEquations(A, problem.n_clock)
         g = A.T @ b
-        del A
+        del A  # (the system holds it)
         diag = system.diagonal() + 1e-9
         accepted = False
         while lam < 1e12:
@@ -150,26 +150,33 @@ class _NormalEquations:
     """``H = A^T A`` of one linearisation and its damped solves.
 
     Without free clock offsets ``H`` is banded (:mod:`dtrack.backend.banded`:
-    a banded Cholesky, O(n u^2) time and ``(u + 1) n`` memory); the offsets'
-    columns couple every state they see, so with them a sparse LU.
+    a banded Cholesky, O(n u^2) time).  Each solve factors a band in place
+    and a retry (a larger damping) sums the band from ``A`` again, so one
+    band and ``A`` are all it holds (a copy of the band per trial doubled
+    the peak of a long flight's smoothing).  The offsets' columns couple
+    every state they see, so with them a sparse LU.
     """
 
     def __init__(self, A, n_clock: int):
+        self._A = A
+        self._band = self._H = None
         if n_clock:
-            self._banded = None
             self._H = (A.T @ A).tocsc()
+            self._diagonal = self._H.diagonal()
         else:
-            self._banded = BandedInformation.from_jacobian(A)
-            self._H = None
+            self._band = BandedInformation.from_jacobian(A)
+            self._diagonal = self._band.diagonal()
 
     def diagonal(self) -> np.ndarray:
-        return self._banded.diagonal() if self._H is None else self._H.diagonal()
+        return self._diagonal
 
     def solve_damped(self, damping, rhs) -> np.ndarray:
         """``(H + diag(damping))^{-1} rhs``; raises LinAlgError or RuntimeError when singular."""
-        if self._H is None:
-            return self._banded.solve_damped(damping, rhs)
-        return spla.splu(self._H + sp.diags(damping, format="csc"), permc_spec="COLAMD").solve(rhs)
+        if self._H is not None:
+            return spla.splu(self._H + sp.diags(damping, format="csc"), permc_spec="COLAMD").solve(rhs)
+        band = self._band if self._band is not None else BandedInformation.from_jacobian(self._A)
+        self._band = None
+        return band.solve_damped(damping, rhs, overwrite=True)
 
 
 #: Newton steps on the clock offsets' profile at most (:func:`solve_with_clocks`).
@@ -463,7 +470,7 @@ def block_tridiagonal_marginals(diag, upper, n: int | None = None, keep=None):
             r, c = np.nonzero(B)
             need = max(need, int((size + c - r).max(initial=0)))
         if need > u:
-            wider = np.zeros((need + 1, n * size))
+            wider = np.zeros((need + 1, n * size), order="F")
             if ab is not None:
                 wider[need - u:] = ab
             ab, u = wider, need
