@@ -335,9 +335,9 @@ def test_all_dead_is_one_line_and_status_2(tmp_path):
 def test_normal_cases_give_the_numbers_of_before():
     """The final smoothing (and the causal track) on normal cases equal the
     code before issue 15's changes (tests/data/final_smoothing_before.npz,
-    written by that code on the same simulated cases) to 1e-6 m; the
-    covariances (linear-time marginals instead of gtsam.Marginals) to 1e-7
-    relative."""
+    written by that code on the same simulated cases) to 1e-6 m (the causal
+    track to 1e-4 m, see below); the covariances (linear-time marginals instead
+    of gtsam.Marginals) to 1e-7 relative."""
     from pathlib import Path
     ref = np.load(Path(__file__).parent / "data" / "final_smoothing_before.npz")
     for flight, seed in (("V", 1), ("L", 2)):
@@ -352,4 +352,8 @@ def test_normal_cases_give_the_numbers_of_before():
             cov = ref[k + "_cov"]
             assert np.abs(r.track.covariance_m2 - cov).max() <= 1e-7 * np.abs(cov).max()
             if mode == "online":
-                assert np.abs(r.online.position_m - ref[k + "_causal_p"]).max() <= 1e-6
+                # the causal track comes from LM re-solves that stop on a relative cost
+                # decrease of 1e-9: the banded Cholesky's rounding (instead of a sparse LU)
+                # moved one stop by an iteration on L/2, 6.2e-5 m at the track's end (0 on
+                # V/1 and with the sparse LU), against causal sigmas of metres
+                assert np.abs(r.online.position_m - ref[k + "_causal_p"]).max() <= 1e-4
