@@ -10,7 +10,8 @@ solves the damped normal equations
 
     (A^T A + \lambda D)\,\delta = -A^T b, \qquad D = \mathrm{diag}(A^T A) + 10^{-9} I
 
-with a sparse LU, and accepts ``x + delta`` when the cost falls (then
+by a banded Cholesky (:mod:`dtrack.backend.banded`; a sparse LU where free
+clock offsets couple every state), and accepts ``x + delta`` when the cost falls (then
 ``lambda /= 10``) or raises ``lambda *= 10``.  Free clock offsets
 (:class:`~dtrack.backend.graph.Problem`) are variables after the states;
 their receivers' windows are interpolated between states (continuous in
@@ -20,8 +21,8 @@ cost decrease is below ``1e-9`` or a step is below ``1e-7`` of the state.
 
 The covariance is that of the Gauss-Newton approximation at the solution,
 the diagonal blocks of the inverse information of the graph linearised at
-the optimum (:func:`marginal_covariances`, linear in the track; equal to
-``gtsam.Marginals``).
+the optimum (:func:`marginal_covariances`, from the same banded factor:
+linear in the track in time and memory; equal to ``gtsam.Marginals``).
 """
 
 from __future__ import annotations
