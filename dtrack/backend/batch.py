@@ -363,9 +363,9 @@ def marginal_covariances(problem: Problem, x, *, priors=(), states=None, with_cl
     A, _, _ = problem.linearize(x, priors)
     s, n = problem.state_size, problem.n_states
     nx, nc = n * s, problem.n_clock
-    A = A.tocsc()
     H_xc = H_cc = None
     if nc:
+        A = A.tocsc()
         A_c = A[:, nx:]
         H_xc = (A[:, :nx].T @ A_c).toarray()
         H_cc = (A_c.T @ A_c).toarray()
