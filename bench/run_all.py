@@ -37,6 +37,8 @@ ARGS = {
                      "--long-s", "60.5", "--batch-steps", "400", "--gtsam-lm-steps", "200"]),
     "evaluation": (["--seeds", "10"], ["--seeds", "1", "--seed-grid-m", "5", "--sections", "seed,bound"]),
     "clock_offset": ([], ["--seeds", "1-2", "--lengths-s", "4,8,12"]),
+    "batch_unaligned": ([], ["--flights", "L", "--seeds", "2"]),
+    "final_smoothing": ([], ["--minutes", "1,4"]),
     "scenes": (["--seeds", "0-299", "--jobs", "2"],
                ["--seeds", "0-7", "--jobs", "2", "--results", str(ROOT / "out" / "bench_scenes_quick" / "results"),
                 "--work", str(ROOT / "out" / "bench_scenes_quick" / "cases")]),
