@@ -10,7 +10,8 @@ solves the damped normal equations
 
     (A^T A + \lambda D)\,\delta = -A^T b, \qquad D = \mathrm{diag}(A^T A) + 10^{-9} I
 
-with a sparse LU, and accepts ``x + delta`` when the cost falls (then
+by a banded Cholesky (:mod:`dtrack.backend.banded`; a sparse LU where free
+clock offsets couple every state), and accepts ``x + delta`` when the cost falls (then
 ``lambda /= 10``) or raises ``lambda *= 10``.  Free clock offsets
 (:class:`~dtrack.backend.graph.Problem`) are variables after the states;
 their receivers' windows are interpolated between states (continuous in
@@ -20,8 +21,8 @@ cost decrease is below ``1e-9`` or a step is below ``1e-7`` of the state.
 
 The covariance is that of the Gauss-Newton approximation at the solution,
 the diagonal blocks of the inverse information of the graph linearised at
-the optimum (:func:`marginal_covariances`, linear in the track; equal to
-``gtsam.Marginals``).
+the optimum (:func:`marginal_covariances`, from the same banded factor:
+linear in the track in time and memory; equal to ``gtsam.Marginals``).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from dtrack.backend.banded import BandedInformation, SingularInformation, single_threaded_blas
 from dtrack.backend.graph import Problem
 from dtrack.backend.slices import drain, lm_units
 from dtrack.errors import NumericalError
@@ -110,15 +112,15 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):
-        H = (A.T @ A).tocsc()
+        system = _NormalEquations(A, problem.n_clock)
         g = A.T @ b
-        diag = H.diagonal() + 1e-9
+        del A  # (the system holds it)
+        diag = system.diagonal() + 1e-9
         accepted = False
         while lam < 1e12:
-            damped = H + sp.diags(lam * diag, format="csc")
             try:
-                delta = spla.splu(damped, permc_spec="COLAMD").solve(-g)
-            except RuntimeError:
+                delta = system.solve_damped(lam * diag, -g)
+            except (RuntimeError, np.linalg.LinAlgError):
                 lam *= 10
                 yield units
                 continue
@@ -129,6 +131,7 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
                 accepted = True
                 break
             lam *= 10
+        del system  # the next linearisation's band replaces it (one band alive at a time)
         if not accepted:
             converged = True  # no descent direction left at any damping: a minimum
             break
@@ -142,6 +145,39 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
         A, b, cost = problem.linearize(x, priors)
         yield units
     return Solution(x, cost, initial, it, converged)
+
+
+class _NormalEquations:
+    """``H = A^T A`` of one linearisation and its damped solves.
+
+    Without free clock offsets ``H`` is banded (:mod:`dtrack.backend.banded`:
+    a banded Cholesky, O(n u^2) time).  Each solve factors a band in place
+    and a retry (a larger damping) sums the band from ``A`` again, so one
+    band and ``A`` are all it holds (a copy of the band per trial doubled
+    the peak of a long flight's smoothing).  The offsets' columns couple
+    every state they see, so with them a sparse LU.
+    """
+
+    def __init__(self, A, n_clock: int):
+        self._A = A
+        self._band = self._H = None
+        if n_clock:
+            self._H = (A.T @ A).tocsc()
+            self._diagonal = self._H.diagonal()
+        else:
+            self._band = BandedInformation.from_jacobian(A)
+            self._diagonal = self._band.diagonal()
+
+    def diagonal(self) -> np.ndarray:
+        return self._diagonal
+
+    def solve_damped(self, damping, rhs) -> np.ndarray:
+        """``(H + diag(damping))^{-1} rhs``; raises LinAlgError or RuntimeError when singular."""
+        if self._H is not None:
+            return spla.splu(self._H + sp.diags(damping, format="csc"), permc_spec="COLAMD").solve(rhs)
+        band = self._band if self._band is not None else BandedInformation.from_jacobian(self._A)
+        self._band = None
+        return band.solve_damped(damping, rhs, overwrite=True)
 
 
 #: Newton steps on the clock offsets' profile at most (:func:`solve_with_clocks`).
@@ -283,24 +319,25 @@ def solve_with_clocks(problem: Problem, x0, *, priors=(), max_iterations: int = 
     return Solution(x, cost, initial, iterations[0], converged, clock.copy())
 
 
+@single_threaded_blas
 def marginal_covariances(problem: Problem, x, *, priors=(), states=None, with_clock: bool = False,
                          clock_information=None):
     """Position and velocity marginal covariances at ``x``, in time linear in the track.
 
     The Gauss-Newton information ``H = A^T A`` of the graph linearised at
     ``x`` (:meth:`Problem.linearize`, the system the solver used) couples
-    state ``k`` only with states up to ``span = max(1, end - start index of
-    a window)`` away.  Grouped in super-states of ``span`` states, ``H`` is
-    block tridiagonal, and the diagonal blocks of its inverse come from one
-    forward Cholesky sweep and one backward sweep
-    (:func:`block_tridiagonal_marginals`): O(n span^2 (2 d)^3), where
+    state ``k`` only with the states of its windows and links, so it is
+    banded; its banded Cholesky and Takahashi's equations give the diagonal
+    blocks of its inverse in one backward sweep
+    (:meth:`dtrack.backend.banded.BandedCholesky.diagonal_blocks`):
+    O(n u^2) time and ``(u + 1) n`` memory for a band of ``u``, where
     ``gtsam.Marginals`` over the whole graph grew faster than the track
     (:func:`gtsam_marginal_covariances` gives the same numbers; a test
     compares them).
 
     Free clock offsets couple every state they see: with ``H_xx`` the
-    states' block (block tridiagonal as above), ``H_xc`` their coupling to
-    the offsets, ``Y = H_xx^{-1} H_xc`` (one sparse LU, ``n_clock``
+    states' block (banded as above), ``H_xc`` their coupling to
+    the offsets, ``Y = H_xx^{-1} H_xc`` (the same Cholesky, ``n_clock``
     right-hand sides) and the Schur complement ``S = H_cc - H_xc^T Y``, the
     offsets' covariance is ``S^{-1}`` and each state's block grows by
     ``Y_k S^{-1} Y_k^T`` (the blocks of the inverse of the arrow matrix):
@@ -325,22 +362,30 @@ def marginal_covariances(problem: Problem, x, *, priors=(), states=None, with_cl
     """
     A, _, _ = problem.linearize(x, priors)
     s, n = problem.state_size, problem.n_states
-    lay = problem.layout
-    # an interpolated window (a free clock) also touches the state after its end's
-    span = max(1, int(np.max(lay.end_index + problem.interpolated - lay.start_index))
-               if len(lay.end_index) else 1)
-    size = span * s
-    nb = -(-n // span)
-    H = (A.T @ A).tocsr()
-    del A
     nx, nc = n * s, problem.n_clock
+    H_xc = H_cc = None
+    if nc:
+        A = A.tocsc()
+        A_c = A[:, nx:]
+        H_xc = (A[:, :nx].T @ A_c).toarray()
+        H_cc = (A_c.T @ A_c).toarray()
+        del A_c
+    H = BandedInformation.from_jacobian(A, nx)
+    del A
+    try:
+        chol = H.cholesky(overwrite=True)
+    except SingularInformation as exc:
+        k = min(exc.index // s, n - 1)
+        t_fail = float(problem.grid.t0_s + k * problem.grid.step_s)
+        raise NumericalError(
+            f"the Dopplers do not determine the track near t = {t_fail:.2f} s (the information "
+            "matrix is singular there: too few or degenerate Dopplers, e.g. a dead receiver or a "
+            "unit slip in the site)") from None
+    del H
     Y = S_inv = report = None
     if nc:
-        H_xc = H[:nx, nx:].toarray()
-        H_cc = H[nx:, nx:].toarray()
-        H = H[:nx, :nx].tocsr()
         try:
-            Y = spla.splu(H.tocsc(), permc_spec="COLAMD").solve(H_xc)
+            Y = chol.solve(H_xc)
             S = H_cc - H_xc.T @ Y if clock_information is None else np.asarray(clock_information, dtype=float)
             evals, evecs = np.linalg.eigh(0.5 * (S + S.T))
             if np.all(evals > 0):
@@ -358,63 +403,33 @@ def marginal_covariances(problem: Problem, x, *, priors=(), states=None, with_cl
             raise NumericalError("the Dopplers do not determine the track and the clock offsets together "
                                  "(singular information)") from None
         S_inv = 0.5 * (S_inv + S_inv.T)
-    pad = nb * size - n * s
-    if pad:
-        # states past the end of the grid: decoupled unit information, no effect on the others
-        H = sp.block_diag((H, sp.identity(pad)), format="csr")
-    # super-blocks read from H as the sweep needs them: no stack of dense blocks is stored
-    rows = [None, None]
-
-    def row(i):
-        if rows[0] != i:
-            rows[0], rows[1] = i, H[i * size:(i + 1) * size]
-        return rows[1]
-
-    def diag(i):
-        return row(i)[:, i * size:(i + 1) * size].toarray()
-
-    def upper(i):
-        return row(i)[:, (i + 1) * size:(i + 2) * size].toarray()
-
     states = np.arange(n) if states is None else np.asarray(list(states), dtype=int)
-    out = np.empty((len(states), s, s))
-    by_block = {}
-    for j, k in enumerate(states):
-        by_block.setdefault(int(k) // span, []).append((j, (int(k) % span) * s))
-
-    def keep(i, cov):
-        for j, off in by_block.get(i, ()):
-            out[j] = cov[off:off + s, off:off + s]
-            if Y is not None:
-                k = int(states[j])
-                yk = Y[k * s:(k + 1) * s]
-                out[j] += yk @ S_inv @ yk.T
-
-    try:
-        block_tridiagonal_marginals(diag, upper, nb, keep)
-    except np.linalg.LinAlgError as exc:
-        k = int(str(exc).split("block ")[-1]) if "block " in str(exc) else 0
-        t_fail = float(problem.grid.t0_s + min(k * span, n - 1) * problem.grid.step_s)
-        raise NumericalError(
-            f"the Dopplers do not determine the track near t = {t_fail:.2f} s (the information "
-            "matrix is singular there: too few or degenerate Dopplers, e.g. a dead receiver or a "
-            "unit slip in the site)") from None
+    out = chol.diagonal_blocks(s, states)
+    if Y is not None:
+        Yk = Y.reshape(n, s, nc)[states]
+        out += np.einsum("kic,cd,kjd->kij", Yk, S_inv, Yk)
+    if not np.all(np.isfinite(out)):
+        raise NumericalError("the track's covariance is not finite (singular information)")
     out = 0.5 * (out + np.swapaxes(out, 1, 2))
     if with_clock:
         return out, (report if report is not None else np.zeros((0, 0)))
     return out
 
 
+@single_threaded_blas
 def block_tridiagonal_marginals(diag, upper, n: int | None = None, keep=None):
     """Diagonal blocks of the inverse of a symmetric positive definite
     block-tridiagonal matrix, by Cholesky (a failed one says where).
 
-    Forward: ``D_0 = A_0``, ``D_i = A_i - B_{i-1}^T D_{i-1}^{-1} B_{i-1}``;
-    backward: ``S_{N-1} = D_{N-1}^{-1}``, ``S_i = D_i^{-1} + W_i S_{i+1}
-    W_i^T`` with ``W_i = D_i^{-1} B_i`` (the RTS smoother's recursion in
-    information form; :func:`dtrack.backend.bound.block_tridiagonal_inverse_diagonal`
-    is the same with LU inverses, for the bound's stacks).  Memory: the
-    ``D_i^{-1}`` and ``W_i``; the ``S_i`` are handed to ``keep`` one at a time.
+    The matrix is laid into band storage at its actual bandwidth ``u`` (the
+    largest distance of a nonzero from the diagonal: a track's information
+    tiled in blocks of ``2 span`` states has a band of ``span + 1`` states,
+    far inside the blocks), factored and swept backward by
+    :mod:`dtrack.backend.banded` (Takahashi's equations), a window of
+    ``S + u`` indices at a time.  Memory: the band, ``(u + 1) N S`` numbers
+    (the sweep of ``D_i^{-1}``, ``W_i = D_i^{-1} B_i`` it replaces kept
+    ``2 N S^2``); the ``S_i`` are handed to ``keep`` one at a time.  Each
+    block is read once.
 
     Parameters
     ----------
@@ -429,7 +444,8 @@ def block_tridiagonal_marginals(diag, upper, n: int | None = None, keep=None):
     Raises
     ------
     numpy.linalg.LinAlgError
-        A pivot block is not positive definite or not finite (``"... block i"``).
+        The matrix is not positive definite, not finite or singular to
+        working precision (``"... block i"``: where the factorisation failed).
     """
     if not callable(diag):
         arrays = (diag, upper)
@@ -441,40 +457,40 @@ def block_tridiagonal_marginals(diag, upper, n: int | None = None, keep=None):
 
         def keep(i, cov):
             collected[i] = cov
-    first = np.asarray(diag(0), dtype=float)
-    size = first.shape[0]
-    eye = np.eye(size)
-    d_inv = np.empty((n, size, size))
-    w = np.empty((max(n - 1, 0), size, size))
-    current = first
+    size = np.asarray(diag(0)).shape[0]
+    tri = np.subtract.outer(np.arange(size), np.arange(size))  # r - c
+    u, ab = -1, None
     for i in range(n):
-        if not np.all(np.isfinite(current)):
-            raise np.linalg.LinAlgError(f"non-finite pivot at block {i}")
-        # scale to unit diagonal: a pivot that is singular to working precision fails here
-        scale = np.sqrt(np.abs(np.diag(current)))
-        if np.any(scale <= 0):
-            raise np.linalg.LinAlgError(f"zero information at block {i}")
-        try:
-            chol = np.linalg.cholesky(current / scale[:, None] / scale[None, :])
-        except np.linalg.LinAlgError:
-            raise np.linalg.LinAlgError(f"not positive definite at block {i}") from None
-        if np.min(np.diag(chol)) < 1e-7:
-            raise np.linalg.LinAlgError(f"singular to working precision at block {i}")
-        li = np.linalg.solve(chol, eye)
-        d_inv[i] = (li.T @ li) / scale[:, None] / scale[None, :]
-        if i < n - 1:
-            b = upper(i)
-            w[i] = d_inv[i] @ b
-            current = diag(i + 1) - b.T @ w[i]
-            current = 0.5 * (current + current.T)
-    cov = d_inv[-1]
-    for i in range(n - 1, -1, -1):
-        if i < n - 1:
-            cov = d_inv[i] + w[i] @ cov @ w[i].T
-            cov = 0.5 * (cov + cov.T)
+        # one pass: the band is the farthest nonzero (or non-finite entry) from the
+        # diagonal so far, widened (the rows shifted) when a later block reaches further
+        D = np.asarray(diag(i), dtype=float)
+        B = np.asarray(upper(i), dtype=float) if i < n - 1 else None
+        r, c = np.nonzero(D)
+        need = int((c - r).max(initial=0))
+        if B is not None:
+            r, c = np.nonzero(B)
+            need = max(need, int((size + c - r).max(initial=0)))
+        if need > u:
+            wider = np.zeros((need + 1, n * size), order="F")
+            if ab is not None:
+                wider[need - u:] = ab
+            ab, u = wider, need
+            rr, cc = np.nonzero((tri <= 0) & (tri >= -u))
+            ur, uc = np.nonzero(size - tri <= u)
+        o = i * size
+        ab[u + rr - cc, o + cc] = D[rr, cc]
+        if B is not None and len(ur):
+            ab[u + ur - uc - size, o + size + uc] = B[ur, uc]
+    try:
+        chol = BandedInformation(ab).cholesky(overwrite=True)
+    except SingularInformation as exc:
+        raise np.linalg.LinAlgError(f"{exc.why} at block {exc.index // size}") from None
+    del ab
+    for start, _, sigma in chol.windows(size):
+        cov = sigma[:size, :size]
         if not np.all(np.isfinite(cov)):
-            raise np.linalg.LinAlgError(f"non-finite covariance at block {i}")
-        keep(i, cov)
+            raise np.linalg.LinAlgError(f"non-finite covariance at block {start // size}")
+        keep(start // size, cov.copy())
     return None if collected is None else np.array(collected)
 
 
