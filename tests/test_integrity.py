@@ -246,3 +246,46 @@ def test_variance_factors_are_the_windowed_mean_square_and_never_below_one():
     assert 1.0 < f[1] < 9.0                         # the window straddles the change
     centred = variance_factors([5.0], t_meas, r, window_s=2.0, centred=True)
     assert centred[0] == pytest.approx((10 * 0.25 + 10 * 9.0) / 20, rel=0.1)
+
+
+def test_long_run_variance_factor_is_one_for_white_residuals_and_tau_for_correlated_ones():
+    """Batch means against the exact variance of an AR(1) block sum:
+    ``Var(S_n) / n = (1 + phi) / (1 - phi) - 2 phi (1 - phi^n) / (n (1 - phi)^2)``."""
+    from dtrack.backend.integrity import long_run_variance_factors
+    rng = np.random.default_rng(3)
+    hop, n_rx, span = 0.05, 10, 200.0
+    t = np.arange(0.0, span, hop)
+    t_all = np.tile(t, n_rx)
+    g = np.repeat(np.arange(n_rx), len(t))
+    white = rng.standard_normal(len(t_all))
+    f = long_run_variance_factors([span - hop / 2], t_all, g, white, window_s=span, block_s=2.0)
+    assert 1.0 <= f[0] < 1.1                             # fits the model: not widened
+    phi = 0.8
+    ar = np.empty((n_rx, len(t)))
+    ar[:, 0] = rng.standard_normal(n_rx)
+    innov = rng.standard_normal((n_rx, len(t))) * np.sqrt(1 - phi**2)   # unit variance
+    for i in range(1, len(t)):
+        ar[:, i] = phi * ar[:, i - 1] + innov[:, i]
+    nb = 40                                              # 2 s blocks of 0.05 s
+    exact = (1 + phi) / (1 - phi) - 2 * phi * (1 - phi**nb) / (nb * (1 - phi) ** 2)
+    f = long_run_variance_factors([span - hop / 2], t_all, g, ar.ravel(), window_s=span, block_s=2.0)
+    assert f[0] == pytest.approx(exact, rel=0.15)       # 1000 blocks: 4.5 % standard error
+    # the mean square alone would say 1: the correlation is what the smoother cannot average
+    assert np.mean(ar**2) == pytest.approx(1.0, rel=0.1)
+
+
+def test_long_run_variance_factor_counts_a_shared_bias_per_receiver():
+    from dtrack.backend.integrity import long_run_variance_factors
+    t = np.arange(0.0, 1.0, 0.1)                         # 10 Dopplers per receiver, one 1 s block
+    t_all, g = np.r_[t, t], np.r_[np.zeros(10, int), np.ones(10, int)]
+    r = np.r_[np.full(10, 0.5), np.full(10, -0.5)]       # opposite biases: receivers are not mixed
+    f = long_run_variance_factors([0.95], t_all, g, r, window_s=1.0, block_s=1.0)
+    assert f[0] == pytest.approx((5.0**2 + 5.0**2) / 20)  # 2.5, where the mean square (0.25) says 1
+    with pytest.raises(ValueError):
+        long_run_variance_factors([0.95], t_all, g, r, window_s=1.0, block_s=0.0)
+
+
+def test_a_scene_whose_legs_cannot_fill_its_duration_takes_its_longest_draw():
+    s = draw_scene(150, "ideal")                         # a hover of 41-56 s drawn for 59 s at 0.7 m/s
+    assert RANGES["long_duration_s"][0] <= s.duration_s <= RANGES["long_duration_s"][1]
+    assert s.facts() == draw_scene(150, "ideal").facts()

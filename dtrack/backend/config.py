@@ -118,10 +118,16 @@ class BackendConfig:
                                          "another echo, a wrong noise level).", unit="1", ge=0, le=1)
     integrity_window_s: float = param(4.0, "Integrity: the emitted covariance of the causal track and the "
                                       "protection level of both tracks are scaled by the a posteriori variance "
-                                      "factor (mean squared normalised residual, at least 1) of the Dopplers "
+                                      "factor (long-run variance of the normalised residuals, at least 1) of the Dopplers "
                                       "of this window (causal: the last seconds; smoothed: centred), so a misfit "
                                       "track does not keep a small covariance (dtrack.backend.integrity).",
                                       unit="s", gt=0)
+    integrity_block_s: float = param(1.0, "Integrity: the residuals of each receiver in that window are summed "
+                                     "in blocks of this length, so errors correlated over up to a block (a "
+                                     "multirotor's vertical wobble, a wrong minimum) count as the smoother sees "
+                                     "them: the factor is the long-run variance (batch means), not the mean "
+                                     "square; at least twice window_s, so the windows' overlap stays inside a "
+                                     "block (dtrack.backend.integrity).", unit="s", gt=0)
     switch_margin: float = param(0.25, "Online: a start-up hypothesis replaces the active one only when its "
                                  "cost is lower by more than this, so near-ties do not flip-flop "
                                  "(docs/backend.md has the runs that set it).", unit=_COST, ge=0)

@@ -341,7 +341,88 @@ def variance_factors(t_rows_s, t_meas_s, normalised_residuals, window_s: float,
     return np.maximum(mean, 1.0)
 
 
-def causal_normalised_residuals(problem, t_rows_s, position_m, velocity_mps) -> tuple[np.ndarray, np.ndarray]:
+def long_run_variance_factors(t_rows_s, t_meas_s, group, normalised_residuals, window_s: float,
+                              block_s: float, centred: bool = False) -> np.ndarray:
+    r"""Variance factor of the Dopplers near each instant with their correlation in
+    time counted (batch means), at least 1.
+
+    Over the Dopplers ``i`` of the window (as in :func:`variance_factors`), each
+    receiver's normalised residuals are summed in consecutive blocks ``b`` of
+    ``block_s`` (counted back from the window's end), and
+
+    .. math::
+
+        f_k = \max\left(1, \frac{\sum_b S_b^2}{\sum_b n_b}\right), \qquad
+        S_b = \sum_{i \in b} r_i ,
+
+    ``n_b`` the block's count.  For residuals that fit the noise model (white
+    in units of their sigma) ``E[S_b^2] = n_b`` and ``f = 1``; for residuals
+    with variance ``s^2`` correlated over ``tau`` Dopplers it is about
+    ``s^2 tau`` (the long-run variance, the batch-means estimator of the
+    integrated autocorrelation time), and a bias shared by a block counts in
+    full.  This is the factor a track's covariance needs: a smoother averages
+    many consecutive Dopplers, and errors that move slowly (the vertical
+    motion of a "fixed-altitude" multirotor seen through each receiver's
+    vertical sensitivity; a track on a wrong minimum) do not average out, so
+    the mean square alone (:func:`variance_factors`) understates them by
+    ``tau``.  Blocks mix receivers never (their misfits differ in sign and
+    size); a receiver's correlation longer than ``block_s`` is cut there.
+
+    Parameters
+    ----------
+    t_rows_s : array_like, shape (n,)
+        The track's instants, s.
+    t_meas_s : array_like, shape (m,)
+        The Dopplers' stamps, s (any order).
+    group : array_like of int, shape (m,)
+        Each Doppler's receiver index.
+    normalised_residuals : array_like, shape (m,)
+        Their residuals divided by their sigma.
+    window_s : float
+        Look-back (or, centred, width) of the window, s.
+    block_s : float
+        Length of a block, s (> 0).
+    centred : bool
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        Factors >= 1 (1 where no Doppler falls in the window).
+
+    References
+    ----------
+    W. K. Newey and K. D. West, "A simple, positive semi-definite,
+    heteroskedasticity and autocorrelation consistent covariance matrix",
+    Econometrica 55, 1987; batch means: G. S. Fishman, "Principles of
+    Discrete Event Simulation", Wiley, 1978.
+    """
+    if not block_s > 0:
+        raise ValueError(f"block_s must be > 0, got {block_s}")
+    t = np.asarray(t_meas_s, dtype=float)
+    order = np.argsort(t, kind="stable")
+    t = t[order]
+    g = np.asarray(group, dtype=int)[order]
+    r = np.asarray(normalised_residuals, dtype=float)[order]
+    rows = np.asarray(t_rows_s, dtype=float)
+    hi_t = rows + (window_s / 2 if centred else 0.0)
+    hi = np.searchsorted(t, hi_t + 1e-9, side="right")
+    lo = np.searchsorted(t, hi_t - window_s + 1e-9, side="right")
+    n_blocks = int(np.ceil(window_s / block_s - 1e-9)) + 1
+    n_groups = int(g.max()) + 1 if len(g) else 1
+    out = np.ones(len(rows))
+    for k in range(len(rows)):
+        a, b = lo[k], hi[k]
+        if b <= a:
+            continue
+        blk = np.minimum(((hi_t[k] + 1e-9 - t[a:b]) // block_s).astype(int), n_blocks - 1)
+        cell = g[a:b] * n_blocks + blk
+        s = np.bincount(cell, weights=r[a:b], minlength=n_groups * n_blocks)
+        out[k] = max(1.0, float(np.sum(s ** 2)) / (b - a))
+    return out
+
+
+def causal_normalised_residuals(problem, t_rows_s, position_m, velocity_mps
+                                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each Doppler's residual at the causal estimate of its own instant, in sigmas.
 
     The instantaneous Doppler of the estimate emitted at the Doppler's stamp
@@ -362,11 +443,13 @@ def causal_normalised_residuals(problem, t_rows_s, position_m, velocity_mps) -> 
         Stamps of the Dopplers scored, s.
     r : ndarray (m,)
         Their residuals divided by their sigma.
+    receiver : ndarray of int (m,)
+        Their receiver indices.
     """
     from dtrack.geometry import bistatic_doppler_hz, lift_planar, lift_planar_velocity
     rows = np.asarray(t_rows_s, dtype=float)
     if not len(rows):
-        return np.empty(0), np.empty(0)
+        return np.empty(0), np.empty(0), np.empty(0, dtype=int)
     t = np.asarray(problem.t_s, dtype=float)
     j = np.clip(np.searchsorted(rows, t), 0, len(rows) - 1)
     j_prev = np.clip(j - 1, 0, len(rows) - 1)
@@ -377,4 +460,5 @@ def causal_normalised_residuals(problem, t_rows_s, position_m, velocity_mps) -> 
     if p.shape[1] == 2:
         p, v = lift_planar(p, problem.site.target_altitude_m), lift_planar_velocity(v)
     f = bistatic_doppler_hz(p, v, problem.illuminator_m[ok], problem.receiver_m[ok], problem.wavelength_m[ok])
-    return t[ok], (f - np.asarray(problem.doppler_hz)[ok]) / np.asarray(problem.sigma_hz)[ok]
+    return (t[ok], (f - np.asarray(problem.doppler_hz)[ok]) / np.asarray(problem.sigma_hz)[ok],
+            np.asarray(problem.receiver_index)[ok])

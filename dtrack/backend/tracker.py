@@ -53,8 +53,8 @@ from dtrack.backend.calibration import apply as apply_calibration
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.graph import Problem, build_problem, check_observable
 from dtrack.backend.hypotheses import best, distinct
-from dtrack.backend.integrity import (causal_normalised_residuals, track_protection_levels,
-                                      unresolved_alternatives, unresolved_margin, variance_factors)
+from dtrack.backend.integrity import (causal_normalised_residuals, long_run_variance_factors,
+                                      track_protection_levels, unresolved_alternatives, unresolved_margin)
 from dtrack.backend.initialiser import (ChiSquareTest, InitResult, chi_square_test,
                                        extend_by_dead_reckoning, initialise)
 from dtrack.backend.models import infer_step_s, segment_index
@@ -245,20 +245,21 @@ def track_from_states(problem: Problem, x, covariance, hypotheses=(), best_index
     hpl = track_protection_levels(x[:, :d], cov, problem.grid.step_s, hypotheses, best_index)
     # a local misfit widens the protection level (the covariance stays the solver's)
     err, _ = problem.doppler_residuals(x)
-    f = variance_factors(problem.grid.t_s, problem.t_s, err / problem.sigma_hz, problem.config.integrity_window_s,
-                         centred=True)
+    f = long_run_variance_factors(problem.grid.t_s, problem.t_s, problem.receiver_index, err / problem.sigma_hz,
+                                  problem.config.integrity_window_s, problem.config.integrity_block_s, centred=True)
     hpl = hpl * np.sqrt(f)
     return Track(problem.grid.t_s.copy(), x[:, :d].copy(), x[:, d:].copy(), cov, {"hpl_m": hpl})
 
 
 def inflate_by_misfit(online: OnlineResult, config: BackendConfig) -> OnlineResult:
     """The causal track with its covariance and protection level scaled by
-    the variance factor of the last ``integrity_window_s`` of Dopplers at the
-    causal estimates (:func:`~dtrack.backend.integrity.variance_factors`)."""
+    the long-run variance factor of the last ``integrity_window_s`` of Dopplers
+    at the causal estimates, in blocks of ``integrity_block_s``
+    (:func:`~dtrack.backend.integrity.long_run_variance_factors`)."""
     if not len(online.t_s):
         return online
-    t, r = causal_normalised_residuals(online.problem, online.t_s, online.position_m, online.velocity_mps)
-    f = variance_factors(online.t_s, t, r, config.integrity_window_s)
+    t, r, g = causal_normalised_residuals(online.problem, online.t_s, online.position_m, online.velocity_mps)
+    f = long_run_variance_factors(online.t_s, t, g, r, config.integrity_window_s, config.integrity_block_s)
     return replace(online, covariance_m2=online.covariance_m2 * f[:, None, None],
                    hpl_m=None if online.hpl_m is None else online.hpl_m * np.sqrt(f))
 

@@ -19,7 +19,9 @@ every scene against them:
 - a flight: the seed's V, L, U, a smooth ``curve``, ``hover`` (hover, then
   legs), or ``turns`` (4-8 legs with random turns of 30-150 degrees, kept
   inside the area); at 0.7-6 m/s (the curve at what its shape allows);
-  short (6-10 s, probability 0.35) or long (30-60 s);
+  short (6-10 s, probability 0.35) or long (30-60 s; a shape whose legs are
+  drawn too short to fill it at 0.7 m/s lasts what its longest of
+  :data:`DRAWS` draws gives);
 - Doppler noise 0.1-2 Hz (log-uniform), the default window and hop;
 - optionally ``dynamics="real"``: the shape flown by the closed-loop
   multirotor of :mod:`dtrack.sim.dynamics` (wobble, gusts, speed changes).
@@ -64,6 +66,8 @@ RANGES = {
 P_ONE_ILLUMINATOR = 0.25
 #: Chance that a flight is short.
 P_SHORT = 0.35
+#: Draws of a flight before a scene takes the longest one (module doc).
+DRAWS = 20
 
 _ORIGIN = Origin(22.6025, 113.9968, 40.0)
 
@@ -226,7 +230,8 @@ def draw_scene(seed: int, dynamics: str = "ideal") -> Scene:
     # a real flight is slowed by its speed changes: some reserve, then cut
     reserve = 1.25 if dynamics == "real" else 1.0
     site = Site(ills, receivers, altitude, _ORIGIN)
-    for _ in range(20):
+    longest = None
+    for _ in range(DRAWS):
         fl = _ideal_flight(rng, shape, duration * reserve, speed, radius, altitude)
         if dynamics == "real":
             params = FlightDynamics.draw(rng, cruise_mps=speed)
@@ -234,9 +239,14 @@ def draw_scene(seed: int, dynamics: str = "ideal") -> Scene:
             fl = _centred(fl)
         if fl.duration_s >= duration - FINE_STEP_S:
             break
+        longest = fl if longest is None or fl.duration_s > longest.duration_s else longest
         speed = max(lo_v, 0.7 * speed)  # too short a path at this speed: slower
-    else:  # pragma: no cover - the shapes are long enough at the lowest speed
-        raise RuntimeError(f"scene {seed}: no flight of {duration:.1f} s")
+    else:
+        # the shape's legs, drawn short, do not fill the duration even at the
+        # lowest speed (seed 150: a hover of 41-56 s for 59 s): the scene
+        # lasts what its longest draw gives (still a long flight)
+        fl = longest
+        duration = float(fl.duration_s)
     fl = _cut(fl, duration)
     if shape == "curve":
         speed = float(np.mean(np.linalg.norm(fl.velocity_mps[:, :2], axis=1)))
