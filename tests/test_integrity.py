@@ -288,4 +288,4 @@ def test_long_run_variance_factor_counts_a_shared_bias_per_receiver():
 def test_a_scene_whose_legs_cannot_fill_its_duration_takes_its_longest_draw():
     s = draw_scene(150, "ideal")                         # a hover of 41-56 s drawn for 59 s at 0.7 m/s
     assert RANGES["long_duration_s"][0] <= s.duration_s <= RANGES["long_duration_s"][1]
-    assert s.facts() == draw_scene(150, "ideal").facts()
+    assert s.flight.duration_s == pytest.approx(s.duration_s)
