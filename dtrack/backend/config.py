@@ -117,10 +117,11 @@ class BackendConfig:
                                          "rejected as gross outliers is not trustworthy (a receiver following "
                                          "another echo, a wrong noise level).", unit="1", ge=0, le=1)
     integrity_window_s: float = param(4.0, "Integrity: the emitted covariance of the causal track and the "
-                                      "protection level of both tracks are scaled by the a posteriori variance "
-                                      "factor (long-run variance of the normalised residuals, at least 1) of the Dopplers "
-                                      "of this window (causal: the last seconds; smoothed: centred), so a misfit "
-                                      "track does not keep a small covariance (dtrack.backend.integrity).",
+                                      "protection level of both tracks are scaled by the variance factor "
+                                      "(long-run variance of the normalised residuals, at least 1) of the "
+                                      "Dopplers of this window (causal: the last seconds; smoothed: centred), so "
+                                      "a misfit track does not keep a small covariance "
+                                      "(dtrack.backend.integrity).",
                                       unit="s", gt=0)
     integrity_block_s: float = param(1.0, "Integrity: the residuals of each receiver in that window are summed "
                                      "in blocks of this length, so errors correlated over up to a block (a "
