@@ -308,6 +308,10 @@ def variance_factors(t_rows_s, t_meas_s, normalised_residuals, window_s: float,
     Dopplers badly and its covariance grows with the misfit instead of
     staying small.  It never shrinks a covariance.
 
+    The tracker uses :func:`long_run_variance_factors` instead, which counts
+    the residuals' correlation in time; this is its special case for
+    residuals that are white (blocks of one Doppler).
+
     Parameters
     ----------
     t_rows_s : array_like, shape (n,)
