@@ -289,3 +289,13 @@ def test_a_scene_whose_legs_cannot_fill_its_duration_takes_its_longest_draw():
     s = draw_scene(150, "ideal")                         # a hover of 41-56 s drawn for 59 s at 0.7 m/s
     assert RANGES["long_duration_s"][0] <= s.duration_s <= RANGES["long_duration_s"][1]
     assert s.flight.duration_s == pytest.approx(s.duration_s)
+
+
+def test_long_run_variance_factor_is_never_below_the_mean_square():
+    """Residuals of a fitted track are high-passed: alternating ones cancel in a
+    block sum, but their mean square (4) still says the fit is poor."""
+    from dtrack.backend.integrity import long_run_variance_factors
+    t = np.arange(0.0, 1.0, 0.1)
+    r = np.where(np.arange(10) % 2, 2.0, -2.0)
+    f = long_run_variance_factors([0.95], t, np.zeros(10, int), r, window_s=1.0, block_s=1.0)
+    assert f[0] == pytest.approx(4.0)

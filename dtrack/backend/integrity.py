@@ -356,8 +356,8 @@ def long_run_variance_factors(t_rows_s, t_meas_s, group, normalised_residuals, w
 
     .. math::
 
-        f_k = \max\left(1, \frac{\sum_b S_b^2}{\sum_b n_b}\right), \qquad
-        S_b = \sum_{i \in b} r_i ,
+        f_k = \max\left(1, \frac{\sum_b S_b^2}{\sum_b n_b},
+        \frac{\sum_i r_i^2}{\sum_b n_b}\right), \qquad S_b = \sum_{i \in b} r_i ,
 
     ``n_b`` the block's count.  For residuals that fit the noise model (white
     in units of their sigma) ``E[S_b^2] = n_b`` and ``f = 1``; for residuals
@@ -371,6 +371,11 @@ def long_run_variance_factors(t_rows_s, t_meas_s, group, normalised_residuals, w
     the mean square alone (:func:`variance_factors`) understates them by
     ``tau``.  Blocks mix receivers never (their misfits differ in sign and
     size); a receiver's correlation longer than ``block_s`` is cut there.
+    Never below the mean square (:func:`variance_factors`): a fitted
+    track's residuals are high-passed (the fit takes up their slow part), so
+    within a block they can be negatively correlated and their block sums
+    understate a misfit that the mean square shows (seeds 2, 30 and 32 of
+    the scenes bench were narrower with the block sums alone).
 
     Parameters
     ----------
@@ -421,7 +426,7 @@ def long_run_variance_factors(t_rows_s, t_meas_s, group, normalised_residuals, w
         blk = np.minimum(((hi_t[k] + 1e-9 - t[a:b]) // block_s).astype(int), n_blocks - 1)
         cell = g[a:b] * n_blocks + blk
         s = np.bincount(cell, weights=r[a:b], minlength=n_groups * n_blocks)
-        out[k] = max(1.0, float(np.sum(s ** 2)) / (b - a))
+        out[k] = max(1.0, float(np.sum(s ** 2)) / (b - a), float(np.sum(r[a:b] ** 2)) / (b - a))
     return out
 
 
