@@ -51,23 +51,46 @@ import json
 import os
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.noise import resolve_noise
-from dtrack.backend.tracker import TrackerResult, track_measurements
 from dtrack.errors import ArgumentError, DtrackError, InputError, Interrupted
-from dtrack.evaluate.scoring import truth_metrics
 from dtrack.frontend import FrontendConfig, StreamRecord, process_capture, stream_capture
 from dtrack.io.atomic import write_text_atomic
 from dtrack.io.capture import read_capture
-from dtrack.io.geojson import write_geojson
 from dtrack.io.outputs import OutputSet
 from dtrack.io.site import read_site, utc_times
 from dtrack.io.tables import (TIME_UTC_COLUMN, read_detections, read_dopplers, read_truth, read_truths,
                               write_detections, write_dopplers, write_hypotheses, write_track, write_tracks)
 from dtrack.types import DopplerMeasurements
+
+if TYPE_CHECKING:
+    from dtrack.backend.tracker import TrackerResult
+
+
+# The back end (SciPy's optimisers and statistics, GTSAM) and the scoring are
+# imported when a run first tracks, not with this module: ``--dopplers-only``
+# and ``dtrack frontend`` never need them, and their imports cost more than
+# the front end's work on a short capture (docs/roofline.md).
+def track_measurements(site, measurements, config):
+    """:func:`dtrack.backend.tracker.track_measurements` (imported on first use)."""
+    from dtrack.backend.tracker import track_measurements as track
+    return track(site, measurements, config)
+
+
+def truth_metrics(*args, **kwargs):
+    """:func:`dtrack.evaluate.scoring.truth_metrics` (imported on first use)."""
+    from dtrack.evaluate.scoring import truth_metrics as metrics
+    return metrics(*args, **kwargs)
+
+
+def write_geojson(*args, **kwargs):
+    """:func:`dtrack.io.geojson.write_geojson` (imported on first use)."""
+    from dtrack.io.geojson import write_geojson as write
+    return write(*args, **kwargs)
 
 
 def capture_recordings(case_dir, site) -> list[Path]:

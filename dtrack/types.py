@@ -21,10 +21,12 @@ dtrack, so every layer can import it.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Iterable, Iterator
+from typing import TYPE_CHECKING, Iterable, Iterator
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+
+if TYPE_CHECKING:
+    from scipy.interpolate import CubicSpline
 
 
 @dataclass
@@ -190,6 +192,7 @@ class Truth:
         The one interpolation of the truth that the bound, the evaluation and
         the plots all use (velocity: its first derivative).
         """
+        from scipy.interpolate import CubicSpline  # here: SciPy's interpolate costs 0.2-0.6 s to import
         return CubicSpline(self.t_s, self.position_m, axis=0)
 
 

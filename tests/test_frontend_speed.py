@@ -99,3 +99,32 @@ def test_instants_out_of_order_are_refused(capture):
     fe.process(fe.k_first)
     with pytest.raises(ValueError, match="in order"):
         fe.process(fe.k_first + 2)
+
+
+_IMPORTS_OF_A_CAPTURE_RUN = r"""
+import sys
+from dtrack.commands import frontend, track          # the two commands' modules and their flags
+from dtrack.pipeline import run_frontend_outputs, track_case
+from dtrack.frontend import process_capture, stream_capture
+from dtrack.plots import spectrogram
+heavy = [m for m in ("gtsam", "factors", "scipy.stats", "scipy.optimize", "scipy.interpolate", "scipy.linalg",
+                     "scipy.sparse", "dtrack.backend.tracker", "dtrack.evaluate.scoring") if m in sys.modules]
+print(",".join(heavy))
+"""
+
+
+def test_a_dopplers_only_run_imports_neither_gtsam_nor_the_back_end():
+    """``--dopplers-only`` and ``dtrack frontend`` import only what the front
+    end uses (issue 14: those imports cost more than a short capture's work)."""
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-c", _IMPORTS_OF_A_CAPTURE_RUN], capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).parents[1]).stdout
+    assert out.strip() == "", f"imported on the front end's path: {out.strip()}"
+
+
+def test_the_configurations_robust_losses_are_the_factors():
+    """``BackendConfig`` names the losses without importing GTSAM; they must be the factors'."""
+    from dtrack.backend.config import ROBUST_LOSSES
+    from factors import ROBUST_LOSSES as IMPLEMENTED
+    assert ROBUST_LOSSES == IMPLEMENTED

@@ -10,7 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from dtrack.config import ParamError, check_params, documented, param
-from factors import ROBUST_LOSSES  # noqa: F401 - the losses the factors implement
+
+#: The robust losses the factors implement (``factors.bistatic_doppler.ROBUST_LOSSES``,
+#: which a test pins to this): named here so that reading the configuration does
+#: not import GTSAM (``--dopplers-only`` never builds a factor).
+ROBUST_LOSSES = ("none", "huber", "cauchy")
 
 MODES = ("online", "batch")
 NOISE_MODELS = ("independent", "overlap", "estimated")

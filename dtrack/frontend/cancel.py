@@ -41,7 +41,6 @@ each hop only computes the products of its own new samples.
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 
 def column_set(n_taps: int, doppler_columns: int = 0, spacing_hz: float = 1.0, column_taps: int = 2):
@@ -137,6 +136,7 @@ def cancel_clutter(reference, surveillance, n_taps=10, history=None, freqs_hz=No
 
 def solve_weights(A, p):
     """Solve the Hermitian normal equations ``A w = p`` (Cholesky, light loading)."""
+    import scipy.linalg  # here, not at the top: the streaming path solves in NumPy (stream._solve_batch)
     A = np.asarray(A, dtype=np.complex128)
     load = 1e-10 * np.real(np.trace(A)) / len(A)
     try:

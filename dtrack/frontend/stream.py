@@ -321,6 +321,10 @@ def _receiver_worker(frontends, indices, queue):
     instant where one of them has a measurement (an exception is put as
     ``(None, exc)``).  The queue is bounded, so a slow consumer stalls the
     worker instead of filling memory."""
+    import signal
+    # The parent's handler (dtrack.cli's, raising Interrupted) is inherited by
+    # fork; a worker the parent ends with SIGTERM just ends, without a traceback.
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     try:
         with threadpool_limits(limits=1):
             frontends = dict(zip(indices, frontends))
@@ -404,6 +408,8 @@ def _run(capture: Capture, config: FrontendConfig, progress=False):
                 merged.extend(part)
             merged.sort(key=lambda r: r[0])
             yield k, k * config.hop_s + config.window_s / 2, merged, frontends
+        for pr in procs:   # all consumed: let them flush their queues and exit
+            pr.join(timeout=5.0)
     finally:
         for pr in procs:
             if pr.is_alive():
