@@ -166,7 +166,7 @@ def stage_profile(capture_dir, config):
     for owner, name, label in ((Recording, "read_into", "read ci16"), (S, "block_lag_products_ext", "lag products"),
                                (S, "edge_corrections", "edge terms"), (S.ReceiverFrontend, "_caf_batch",
                                                                      "solve + z + FFT"),
-                               (S, "find_candidates", "CFAR + peaks"), (S.DopplerTracker, "step", "tracker"),
+                               (S.ReceiverFrontend, "_detect_batch", "CFAR + peaks"), (S.DopplerTracker, "step", "tracker"),
                                (S, "_smooth_receiver", "smoother"), (S.ReceiverFrontend, "process", "per hop, all")):
         wrap(owner, name, label)
     try:

@@ -75,7 +75,7 @@ def test_batched_caf_equals_the_one_window_reference_path(capture):
     for k in range(fe.k_first, fe.k_first + 30):
         if not fe._pending:
             fe._fill(k)
-        batched = fe._pending[0][5]
+        batched = fe._pending[0][5][0]            # (power, spec), then the detections
         fe.process(k)
         power, spec = fe.caf()
         np.testing.assert_allclose(batched[0], power, rtol=1e-9, atol=1e-12 * power.max())
@@ -128,3 +128,57 @@ def test_the_configurations_robust_losses_are_the_factors():
     from dtrack.backend.config import ROBUST_LOSSES
     from factors import ROBUST_LOSSES as IMPLEMENTED
     assert ROBUST_LOSSES == IMPLEMENTED
+
+
+def test_detection_of_a_batch_equals_one_caf_at_a_time(capture):
+    """:func:`find_candidates_batch` over many CAFs (peaks near zero, lines,
+    two-echo searches, CAFs without peaks) gives each CAF's own result."""
+    from dtrack.frontend.detect import find_candidates, find_candidates_batch
+    rec = read_capture(capture).recordings[1]
+    fe = ReceiverFrontend(rec, FrontendConfig(batch_hops=16))
+    cafs = []
+    for k in range(fe.k_first, fe.k_first + 48):
+        if not fe._pending:
+            fe._fill(k)
+        cafs.append(fe._pending[0][5][0])
+        fe.process(k)
+    rng = np.random.default_rng(5)
+    noise_only = rng.exponential(1e-9, (2, len(cafs[0][0])))       # no echo above the CFAR threshold
+    power = np.concatenate([np.stack([p for p, _ in cafs]), noise_only])
+    spec = np.concatenate([np.stack([s for _, s in cafs]), np.sqrt(noise_only).astype(complex)])
+    many = find_candidates_batch(fe.doppler, power, fe.c, spec, fe.response)
+    assert sum(len(f) for f, _, _ in many) > len(cafs)
+    for row, (f, snr, noise) in enumerate(many):
+        f1, snr1, noise1 = find_candidates(fe.doppler, power[row], fe.c, spec[row], fe.response)
+        np.testing.assert_allclose(f, f1, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(snr, snr1, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(noise, noise1)
+
+
+def test_two_echo_searches_at_once_equal_one_by_one():
+    from dtrack.frontend.detect import TaperResponse, refine_near_zero, split_two_echoes
+    rng = np.random.default_rng(11)
+    n, dt, nfft = 1000, 5e-4, 4096
+    t = np.arange(n) * dt
+    taper = np.hanning(n + 2)[1:-1]
+    resp = TaperResponse(taper, dt, 40.0)
+    dop = np.fft.fftshift(np.fft.fftfreq(nfft, dt))
+    specs, f0s = [], []
+    for f1, f2, a2 in ((10.0, 11.3, 1.5), (-40.2, -39.1, 0.7), (60.0, 0.0, 0.0), (3.1, 0.0, 2.0), (-4.4, -0.3, 1.0)):
+        z = np.exp(2j * np.pi * f1 * t) + a2 * np.exp(2j * np.pi * f2 * t + 1j)
+        z += 0.02 * (rng.standard_normal(n) + 1j * rng.standard_normal(n))
+        spec = np.fft.fftshift(np.fft.fft(z * taper, nfft))
+        specs.append(spec)
+        f0s.append(dop[np.argmax(np.abs(spec))] + rng.uniform(-0.2, 0.2))
+    specs, f0s = np.array(specs), np.array(f0s)
+    one, two, fp, pp = split_two_echoes(specs, dop, f0s, resp, n * dt, min_misfit=0.15)
+    assert np.any(one <= 0.15) and np.any(one > 0.15)          # lone echoes and searches, in one call
+    for m in range(len(f0s)):
+        o, w, f, p = split_two_echoes(specs[m], dop, f0s[m], resp, n * dt, min_misfit=0.15)
+        np.testing.assert_allclose([one[m], two[m]], [o, w], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(fp[m], f, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(pp[m], p, rtol=1e-9)
+    fz, share = refine_near_zero(specs, dop, f0s, resp, n * dt)
+    for m in range(len(f0s)):
+        np.testing.assert_allclose([fz[m], share[m]], refine_near_zero(specs[m], dop, f0s[m], resp, n * dt),
+                                   rtol=1e-9, atol=1e-9)

@@ -17,6 +17,8 @@ with a Hann taper and 4x zero padding its bias is below 0.01 of a bin.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 
@@ -25,8 +27,8 @@ def ca_cfar(power, gamma, half_length, guard=0, circular=True, mode="ca"):
 
     Parameters
     ----------
-    power : ndarray, shape (n,)
-        Power per cell (linear).
+    power : ndarray, shape (n,) or (w, n)
+        Power per cell (linear); several spectra as rows (circular only).
     gamma : float
         Threshold scale on the training mean.
     half_length : int
@@ -43,21 +45,23 @@ def ca_cfar(power, gamma, half_length, guard=0, circular=True, mode="ca"):
 
     Returns
     -------
-    detected : ndarray of bool, shape (n,)
-    noise : ndarray, shape (n,)
+    detected : ndarray of bool, shape of ``power``
+    noise : ndarray, shape of ``power``
         Training mean at each cell (the local noise estimate).
     """
     p = np.asarray(power, dtype=float)
-    n = len(p)
+    n = p.shape[-1]
     C, G = int(half_length), int(guard)
     if circular:
-        ext = np.concatenate([p[n - C - G:], p, p[:C + G]])
-        cs = np.concatenate([[0.0], np.cumsum(ext)])
+        ext = np.concatenate([p[..., n - C - G:], p, p[..., :C + G]], axis=-1)
+        cs = np.concatenate([np.zeros(p.shape[:-1] + (1,)), np.cumsum(ext, axis=-1)], axis=-1)
         # cell i sits at ext index i + C + G; slices instead of index arrays
-        left = cs[C:C + n] - cs[0:n]
-        right = cs[2 * C + 2 * G + 1:2 * C + 2 * G + 1 + n] - cs[C + 2 * G + 1:C + 2 * G + 1 + n]
+        left = cs[..., C:C + n] - cs[..., 0:n]
+        right = cs[..., 2 * C + 2 * G + 1:2 * C + 2 * G + 1 + n] - cs[..., C + 2 * G + 1:C + 2 * G + 1 + n]
         noise = (left + right) / (2 * C) if mode == "ca" else np.minimum(left, right) / C
     else:
+        if p.ndim != 1:
+            raise ValueError("ca_cfar: several rows only with circular=True")
         cs = np.concatenate([[0.0], np.cumsum(p)])
         i = np.arange(n)
         lo1, hi1 = np.clip(i - G - C, 0, n), np.clip(i - G, 0, n)
@@ -73,16 +77,18 @@ def cfar_false_alarm_probability(gamma, half_length):
     return (1.0 + gamma / n) ** (-n)
 
 
-def refine_peak(power, index, step):
+def refine_peak(power, index, step, rows=None):
     """Sub-bin position of a peak: vertex of a parabola through log power.
 
     Parameters
     ----------
-    power : ndarray, shape (n,)
+    power : ndarray, shape (n,) or (w, n)
     index : int or ndarray of int
-        Peak cells (not at the ends).
+        Peak cells (circular neighbours).
     step : float
         Cell spacing (Hz).
+    rows : ndarray of int, optional
+        With a 2-D ``power``: the row of each peak.
 
     Returns
     -------
@@ -92,9 +98,9 @@ def refine_peak(power, index, step):
         Interpolated power at the vertex.
     """
     i = np.asarray(index)
-    n = len(power)
+    n = power.shape[-1]
     def lp(j):  # log power only where needed
-        return np.log(np.maximum(power[j % n], 1e-300))
+        return np.log(np.maximum(power[j % n] if rows is None else power[rows, j % n], 1e-300))
     a, b, c = lp(i - 1), lp(i), lp(i + 1)
     den = a - 2 * b + c
     delta = np.where(den < 0, 0.5 * (a - c) / np.where(den < 0, den, -1.0), 0.0)
@@ -132,6 +138,31 @@ class TaperResponse:
         return np.interp(np.asarray(nu, dtype=float), self.nu, self.h)
 
 
+def _runs(doppler_hz, center_hz, half_hz):
+    """The bins with ``|doppler_hz - center_hz[m]| <= half_hz`` for each ``m``
+    (contiguous on an increasing axis), as a padded index matrix.
+
+    Returns
+    -------
+    index : ndarray of int, shape (M, n)
+        Bin indices, the rows padded with their last bin.
+    valid : ndarray of bool, shape (M, n)
+        Which entries are bins of the row (False: padding).
+    """
+    mask = np.abs(doppler_hz[None, :] - np.asarray(center_hz, dtype=float)[:, None]) <= half_hz
+    count = mask.sum(axis=1)
+    start = np.argmax(mask, axis=1)
+    k = np.arange(max(int(count.max()), 1))
+    valid = k[None, :] < count[:, None]
+    index = start[:, None] + np.minimum(k[None, :], np.maximum(count - 1, 0)[:, None])
+    return index, valid
+
+
+def _cdot(a, b):
+    """``sum_i conj(a_i) b_i`` along the last axis."""
+    return np.einsum("...i,...i->...", a.conj(), b)
+
+
 def refine_near_zero(spectrum, doppler_hz, f0_hz, response, window_s, min_abs_hz=None):
     r"""Doppler of a slow echo, fitted jointly with a zero-Doppler component.
 
@@ -147,51 +178,69 @@ def refine_near_zero(spectrum, doppler_hz, f0_hz, response, window_s, min_abs_hz
     within ``3/T`` of the peak.  A parabola on the power alone is biased
     away from zero there by up to a few Hz.
 
+    Parameters
+    ----------
+    spectrum : ndarray of complex, shape (n,) or (M, n)
+        Complex CAF; one row per peak when ``f0_hz`` is an array.
+    doppler_hz : ndarray, shape (n,)
+    f0_hz : float or ndarray, shape (M,)
+        The peaks (several at once: one vectorised fit for all).
+    response : TaperResponse
+    window_s : float
+
     Returns
     -------
-    f_hz : float
+    f_hz : float or ndarray, shape (M,)
         Refined Doppler, Hz (NaN when the fit fails).
-    target_share : float
+    target_share : float or ndarray, shape (M,)
         Share of the energy near the peak that the moving component explains
         beyond the zero-Doppler one alone (small: the peak is cancellation
         residue, not an echo).
     """
+    scalar = np.ndim(f0_hz) == 0
+    f0 = np.atleast_1d(np.asarray(f0_hz, dtype=float))
+    spec = np.asarray(spectrum)
+    spec = np.broadcast_to(spec, (len(f0), spec.shape[-1])) if spec.ndim == 1 else spec
     df = doppler_hz[1] - doppler_hz[0]
     lo = min_abs_hz if min_abs_hz is not None else 0.5 / window_s
-    half = 3.0 / window_s
-    sel = np.flatnonzero(np.abs(doppler_hz - f0_hz) <= half)
-    nu, S = doppler_hz[sel], spectrum[sel]
-    H0 = response(nu)
-    h00 = np.vdot(H0, H0).real
-    h0s = np.vdot(H0, S)
-    ss = np.vdot(S, S).real
-    if f0_hz >= 0:
-        a, b = max(f0_hz - 4 * df - 1.0, lo), max(f0_hz + 4 * df, lo + df)
-    else:
-        a, b = min(f0_hz - 4 * df, -lo - df), min(f0_hz + 4 * df + 1.0, -lo)
+    idx, valid = _runs(doppler_hz, f0, 3.0 / window_s)
+    nu = doppler_hz[idx]
+    S = np.where(valid, np.take_along_axis(spec, idx, axis=1), 0.0)
+    H0 = np.where(valid, response(nu), 0.0)
+    h00 = _cdot(H0, H0).real
+    h0s = _cdot(H0, S)
+    ss = _cdot(S, S).real
+    a = np.where(f0 >= 0, np.maximum(f0 - 4 * df - 1.0, lo), np.minimum(f0 - 4 * df, -lo - df))
+    b = np.where(f0 >= 0, np.maximum(f0 + 4 * df, lo + df), np.minimum(f0 + 4 * df + 1.0, -lo))
     # Residual energy of the 2-column least squares, in closed form, for a
     # grid of f at once; then a parabola through the best three.
-    f = np.linspace(a, b, 61)
-    G = response(nu[None, :] - f[:, None])                       # (n_f, n_bins)
-    gg = np.einsum("fi,fi->f", G.conj(), G).real
-    g0 = G.conj() @ H0
-    gs = G.conj() @ S
-    det = gg * h00 - np.abs(g0) ** 2
-    ok = det > 1e-12 * gg * h00
-    explained = np.where(ok, (h00 * np.abs(gs) ** 2 + gg * abs(h0s) ** 2
-                              - 2 * (np.conj(gs) * g0 * h0s).real) / np.where(ok, det, 1.0), 0.0)
-    cost = ss - explained
-    k = int(np.argmin(cost))
-    f_best, c_best = f[k], cost[k]
-    if 0 < k < len(f) - 1:
-        c1, c2, c3 = cost[k - 1], cost[k], cost[k + 1]
-        den = c1 - 2 * c2 + c3
-        if den > 0:
-            step = f[1] - f[0]
-            f_best = f[k] + 0.5 * (c1 - c3) / den * step
-            c_best = c2 - 0.125 * (c1 - c3) ** 2 / den
-    dc_only = ss - abs(h0s) ** 2 / h00
-    return float(f_best), float((dc_only - c_best) / ss)
+    f = np.linspace(a, b, 61, axis=-1)                                      # (M, n_f)
+    G = np.where(valid[:, None, :], response(nu[:, None, :] - f[:, :, None]), 0.0)   # (M, n_f, n_bins)
+    Gc = G.conj()
+    gg = np.einsum("mfi,mfi->mf", Gc, G).real
+    g0 = np.matmul(Gc, H0[:, :, None])[:, :, 0]
+    gs = np.matmul(Gc, S[:, :, None])[:, :, 0]
+    det = gg * h00[:, None] - np.abs(g0) ** 2
+    ok = det > 1e-12 * gg * h00[:, None]
+    explained = np.where(ok, (h00[:, None] * np.abs(gs) ** 2 + gg * np.abs(h0s)[:, None] ** 2
+                              - 2 * (np.conj(gs) * g0 * h0s[:, None]).real) / np.where(ok, det, 1.0), 0.0)
+    cost = ss[:, None] - explained
+    m = np.arange(len(f0))
+    k = np.argmin(cost, axis=1)
+    f_best, c_best = f[m, k], cost[m, k]
+    inner = (k > 0) & (k < f.shape[1] - 1)
+    kk = np.clip(k, 1, f.shape[1] - 2)
+    c1, c2, c3 = cost[m, kk - 1], cost[m, kk], cost[m, kk + 1]
+    den = c1 - 2 * c2 + c3
+    vertex = inner & (den > 0)
+    safe = np.where(vertex, den, 1.0)
+    f_best = np.where(vertex, f[m, kk] + 0.5 * (c1 - c3) / safe * (f[:, 1] - f[:, 0]), f_best)
+    c_best = np.where(vertex, c2 - 0.125 * (c1 - c3) ** 2 / safe, c_best)
+    dc_only = ss - np.abs(h0s) ** 2 / h00
+    share = (dc_only - c_best) / ss
+    if scalar:
+        return float(f_best[0]), float(share[0])
+    return f_best, share
 
 
 def split_two_echoes(spectrum, doppler_hz, f0_hz, response, window_s, span_hz=4.0, n_grid=81, min_misfit=0.0):
@@ -205,64 +254,99 @@ def split_two_echoes(spectrum, doppler_hz, f0_hz, response, window_s, span_hz=4.
     one.  Skipped (returns the one-echo misfit twice) when one echo already
     leaves at most ``min_misfit`` unexplained.
 
+    Parameters
+    ----------
+    spectrum : ndarray of complex, shape (n,) or (M, n)
+        Complex CAF; one row per peak when ``f0_hz`` is an array.
+    doppler_hz : ndarray, shape (n,)
+    f0_hz : float or ndarray, shape (M,)
+        The peaks (several at once: one vectorised search for all).
+
     Returns
     -------
-    misfit_one : float
+    misfit_one : float or ndarray, shape (M,)
         Unexplained share of the energy with one echo at ``f0_hz``.
-    misfit_two : float
+    misfit_two : float or ndarray, shape (M,)
         Unexplained share with the best pair.
-    f_hz : ndarray, shape (2,)
+    f_hz : ndarray, shape (2,) or (M, 2)
         The pair, Hz.
-    power : ndarray, shape (2,)
+    power : ndarray, shape (2,) or (M, 2)
         ``|a_k|^2 |H(0)|^2``: each echo's peak power (units of the CAF).
     """
-    sel = np.abs(doppler_hz - f0_hz) <= span_hz + 2.0 / window_s
-    nu, S = doppler_hz[sel], spectrum[sel]
-    ss = np.vdot(S, S).real
-    g0 = response(nu - f0_hz)
-    one = 1.0 - abs(np.vdot(g0, S)) ** 2 / (np.vdot(g0, g0).real * ss)
-    if one <= min_misfit:  # a lone echo: skip the pair search
-        return float(one), float(one), np.array([f0_hz, np.nan]), np.array([np.nan, np.nan])
-    f = np.linspace(f0_hz - span_hz, f0_hz + span_hz, n_grid)
-    R = response(nu[None, :] - f[:, None])                   # (n_f, n_bins)
-    Rc = R.conj()
-    gram = Rc @ R.T                                          # <R_i, R_j>
-    gs = Rc @ S
-    d = np.real(np.diag(gram))
-    # Only the pairs i < j far enough apart (under half of the grid) are
-    # evaluated, element for element as over the whole grid, in the same order.
-    pi, pj = _apart_pairs(f)
-    gp = gram[pi, pj]
-    dd = d[pi] * d[pj]
-    det = dd - (gp.real ** 2 + gp.imag ** 2)
-    ok = det > 1e-9 * dd
-    gsi, gsj = gs[pi], gs[pj]
-    expl = (d[pj] * np.abs(gsi) ** 2 + d[pi] * np.abs(gsj) ** 2
-            - 2 * np.real(np.conj(gsi) * gp * gsj)) / np.where(ok, det, 1.0)
-    expl = np.where(ok, expl, -np.inf)
-    if not len(expl):
-        return float(one), float(one), np.array([f0_hz, np.nan]), np.array([np.nan, np.nan])
-    best = int(np.argmax(expl))
-    i, j = int(pi[best]), int(pj[best])
-    expl_ij = expl[best]
-    M = np.array([[d[i], gram[i, j]], [np.conj(gram[i, j]), d[j]]])
-    a = np.linalg.solve(M, np.array([gs[i], gs[j]]))
-    h0 = abs(response(np.array([0.0]))[0]) ** 2
-    return float(one), float(1.0 - expl_ij / ss), np.array([f[i], f[j]]), np.abs(a) ** 2 * h0
+    scalar = np.ndim(f0_hz) == 0
+    f0 = np.atleast_1d(np.asarray(f0_hz, dtype=float))
+    spec = np.asarray(spectrum)
+    spec = np.broadcast_to(spec, (len(f0), spec.shape[-1])) if spec.ndim == 1 else spec
+    idx, valid = _runs(doppler_hz, f0, span_hz + 2.0 / window_s)
+    nu = doppler_hz[idx]
+    S = np.where(valid, np.take_along_axis(spec, idx, axis=1), 0.0)
+    ss = _cdot(S, S).real
+    g0 = np.where(valid, response(nu - f0[:, None]), 0.0)
+    one = 1.0 - np.abs(_cdot(g0, S)) ** 2 / (_cdot(g0, g0).real * ss)
+    two = one.copy()
+    f_pair = np.stack([f0, np.full(len(f0), np.nan)], axis=1)
+    p_pair = np.full((len(f0), 2), np.nan)
+    s = np.flatnonzero(~(one <= min_misfit))        # a lone echo: no pair search
+    if len(s):
+        f = np.linspace(f0[s] - span_hz, f0[s] + span_hz, n_grid, axis=-1)               # (m, n_f)
+        R = np.where(valid[s, None, :], response(nu[s, None, :] - f[:, :, None]), 0.0)  # (m, n_f, n_bins)
+        Rc = R.conj()
+        gram = np.matmul(Rc, np.swapaxes(R, 1, 2))                                      # <R_i, R_j>
+        gs = np.matmul(Rc, S[s, :, None])[:, :, 0]
+        d = np.real(np.diagonal(gram, axis1=1, axis2=2))
+        # Only the pairs i < j far enough apart (two echoes, not one) are
+        # evaluated, in row-major order: the first best is the pair.
+        pi, pj = _pair_candidates(n_grid, 2.0 * span_hz / (n_grid - 1), _MIN_APART_HZ)
+        gp = gram[:, pi, pj]
+        dd = d[:, pi] * d[:, pj]
+        det = dd - (gp.real ** 2 + gp.imag ** 2)
+        ok = ((f[:, pj] - f[:, pi]) > _MIN_APART_HZ) & (det > 1e-9 * dd)
+        gsi, gsj = gs[:, pi], gs[:, pj]
+        expl = (d[:, pj] * np.abs(gsi) ** 2 + d[:, pi] * np.abs(gsj) ** 2
+                - 2 * np.real(np.conj(gsi) * gp * gsj)) / np.where(ok, det, 1.0)
+        expl = np.where(ok, expl, -np.inf)
+        best = np.argmax(expl, axis=1) if len(pi) else np.zeros(len(s), dtype=int)
+        found = np.isfinite(expl[np.arange(len(s)), best]) if len(pi) else np.zeros(len(s), dtype=bool)
+        # no usable pair: the two-echo fit is no better (misfit_two = inf, the caller keeps one echo)
+        two[s[~found]] = np.inf
+        s, best = s[found], best[found]
+        if len(s):
+            m = np.flatnonzero(found)
+            i, j = pi[best], pj[best]
+            gij = gram[m, i, j]
+            M = np.stack([np.stack([d[m, i], gij], -1), np.stack([np.conj(gij), d[m, j]], -1)], -2)
+            a = np.linalg.solve(M, np.stack([gs[m, i], gs[m, j]], -1)[:, :, None])[:, :, 0]
+            h0 = abs(response(np.array([0.0]))[0]) ** 2
+            two[s] = 1.0 - expl[m, best] / ss[s]
+            f_pair[s] = np.stack([f[m, i], f[m, j]], -1)
+            p_pair[s] = np.abs(a) ** 2 * h0
+    if scalar:
+        return float(one[0]), float(two[0]), f_pair[0], p_pair[0]
+    return one, two, f_pair, p_pair
 
 
-def _apart_pairs(f, min_apart_hz=0.3):
-    """Index pairs ``i < j`` of the grid ``f`` with ``f_j - f_i > min_apart_hz``
-    (two echoes, not one), in row-major order."""
-    apart = (f[None, :] - f[:, None]) > min_apart_hz
-    return np.nonzero(apart)
+#: Two grid points of the two-echo search closer than this are one echo.
+_MIN_APART_HZ = 0.3
 
 
-def local_peaks(power, mask):
-    """Indices of detected cells that are local maxima (circular)."""
+@functools.lru_cache(maxsize=8)
+def _pair_candidates(n_grid, step_hz, min_apart_hz):
+    """Index pairs ``i < j`` (row-major) of a grid of ``n_grid`` points
+    ``step_hz`` apart that may be more than ``min_apart_hz`` apart: those at
+    least ``min_apart_hz`` apart up to rounding, which the exact test on the
+    grid's values then decides (the same pairs as testing every pair)."""
+    k = np.arange(n_grid)
+    far = (k[None, :] - k[:, None]) * step_hz >= min_apart_hz * (1 - 1e-6) - 1e-12
+    far &= k[None, :] > k[:, None]
+    pi, pj = np.nonzero(far)
+    return pi, pj
+
+
+def local_peak_mask(power, mask):
+    """Detected cells that are local maxima (circular), along the last axis."""
     p = np.asarray(power)
-    ext = np.concatenate([p[-1:], p, p[:1]])        # circular neighbours
-    return np.flatnonzero(mask & (p >= ext[:-2]) & (p > ext[2:]))
+    ext = np.concatenate([p[..., -1:], p, p[..., :1]], axis=-1)        # circular neighbours
+    return mask & (p >= ext[..., :-2]) & (p > ext[..., 2:])
 
 
 def find_candidates(doppler_hz, power, config, spectrum=None, response=None):
@@ -288,34 +372,72 @@ def find_candidates(doppler_hz, power, config, spectrum=None, response=None):
         Peak power over the CFAR noise estimate, dB.
     noise : ndarray, shape (n,)
         CFAR noise estimate per cell (for SNR at any Doppler).
+
+    See Also
+    --------
+    find_candidates_batch : the same for several CAFs at once.
+    """
+    spectra = None if spectrum is None else np.asarray(spectrum)[None]
+    return find_candidates_batch(doppler_hz, np.asarray(power)[None], config, spectra, response)[0]
+
+
+def _top_per_row(rows, value, n_top):
+    """Indices into ``rows`` / ``value`` of each row's ``n_top`` largest
+    values, largest first, rows in order."""
+    if not len(rows):
+        return np.zeros(0, dtype=int)
+    order = np.lexsort((-value, rows))
+    r = rows[order]
+    first = np.searchsorted(r, r, side="left")
+    return order[np.arange(len(r)) - first < n_top]
+
+
+def find_candidates_batch(doppler_hz, power, config, spectrum=None, response=None):
+    """:func:`find_candidates` of several CAFs, each stage one vectorised
+    call for all of them (the per-hop Python and NumPy call overhead, not
+    the arithmetic, is what detection costs: docs/roofline.md).
+
+    Parameters
+    ----------
+    doppler_hz : ndarray, shape (n,)
+    power : ndarray, shape (w, n)
+        One CAF per row.
+    config : FrontendConfig
+    spectrum : ndarray of complex, shape (w, n), optional
+    response : TaperResponse, optional
+
+    Returns
+    -------
+    list of (doppler_hz, snr_db, noise)
+        Per row, what :func:`find_candidates` returns for it.
     """
     c = config
+    power = np.asarray(power)
+    n_win, n = power.shape
     df = float(doppler_hz[1] - doppler_hz[0])
     C = max(int(round(c.cfar_half_length_hz / df)), 1)
     G = int(round(c.cfar_guard_hz / df))
+    refine = spectrum is not None and response is not None
     # The zero-Doppler residue of cancellation would raise the noise estimate
     # of every cell whose training cells reach it (masking slow targets):
     # the CFAR sees the median there instead.
     p_cfar = np.array(power, dtype=float)
-    p_cfar[np.abs(doppler_hz) < c.zero_doppler_exclusion_hz] = np.median(p_cfar)
+    p_cfar[:, np.abs(doppler_hz) < c.zero_doppler_exclusion_hz] = np.median(p_cfar, axis=1)[:, None]
     detected, noise = ca_cfar(p_cfar, c.cfar_gamma, C, G, circular=True, mode=c.cfar_mode)
-    peaks = local_peaks(p_cfar, detected)
+    rows, peaks = np.nonzero(local_peak_mask(p_cfar, detected))
     if peaks.size == 0:
-        return np.zeros(0), np.zeros(0), noise
-    offset, peak_power = refine_peak(power, peaks, df)
+        return [(np.zeros(0), np.zeros(0), noise[w]) for w in range(n_win)]
+    offset, peak_power = refine_peak(power, peaks, df, rows)
     f = doppler_hz[peaks] + offset
-    if spectrum is not None and response is not None and c.near_zero_refine_hz > 0:
-        T = c.window_s
+    keep = np.ones(len(f), dtype=bool)
+    if refine and c.near_zero_refine_hz > 0:
         near = np.flatnonzero(np.abs(f) < c.near_zero_refine_hz)
-        residue = np.zeros(len(f), dtype=bool)
-        for j in near[np.argsort(peak_power[near])[::-1][:3]]:      # the strongest three
-            fj, share = refine_near_zero(spectrum, doppler_hz, f[j], response, T)
-            if np.isfinite(fj):
-                f[j] = fj
-            residue[j] = share < 0.5
-    keep = (np.abs(f) >= c.zero_doppler_exclusion_hz) & (np.abs(f) <= c.doppler_max_hz)
-    if spectrum is not None and response is not None and c.near_zero_refine_hz > 0:
-        keep &= ~residue
+        js = near[_top_per_row(rows[near], peak_power[near], 3)]      # each CAF's strongest three
+        if len(js):
+            fj, share = refine_near_zero(spectrum[rows[js]], doppler_hz, f[js], response, c.window_s)
+            f[js] = np.where(np.isfinite(fj), fj, f[js])
+            keep[js] = ~(share < 0.5)
+    keep &= (np.abs(f) >= c.zero_doppler_exclusion_hz) & (np.abs(f) <= c.doppler_max_hz)
     if c.line_spacing_hz > 0 and c.line_orders > 0:
         orders = np.concatenate([-np.arange(1, c.line_orders + 1), np.arange(1, c.line_orders + 1)])
         # Fixed lines of the illuminator itself (what cancellation left of them).
@@ -324,32 +446,41 @@ def find_candidates(doppler_hz, power, config, spectrum=None, response=None):
         keep &= ~on_line
         # Sidelobes of a stronger echo one or more line spacings away.
         w = max(int(round(c.line_width_hz / df)), 1)
-        n = len(power)
         margin = 10 ** (c.line_sidelobe_margin_db / 10)
         js = np.flatnonzero(keep)
         if js.size:  # all kept peaks at once: (peak, order, cell) indices
             shifts = np.round(orders * c.line_spacing_hz / df).astype(int)
             around = (peaks[js][:, None, None] + shifts[None, :, None] + np.arange(-w, w + 1)[None, None, :]) % n
-            keep[js[power[around].max(axis=(1, 2)) > margin * peak_power[js]]] = False
-    f, pk, idx = f[keep], peak_power[keep], peaks[keep]
-    noise_pk = noise[idx]
-    if spectrum is not None and response is not None and c.split_misfit > 0 and len(f):
-        # A peak one echo explains badly but two explain well is two echoes.
-        extra_f, extra_p, extra_n = [], [], []
-        for j in np.argsort(pk)[::-1][:3]:
-            if abs(f[j]) < c.near_zero_refine_hz:
-                continue  # near zero the second component is the cancellation residue (refine_near_zero)
-            one, two, fs2, p2 = split_two_echoes(spectrum, doppler_hz, f[j], response, c.window_s,
+            side = power[rows[js][:, None, None], around].max(axis=(1, 2))
+            keep[js[side > margin * peak_power[js]]] = False
+    rows, f, pk, idx = rows[keep], f[keep], peak_power[keep], peaks[keep]
+    noise_pk = noise[rows, idx]
+    extra = np.zeros(0, dtype=int)
+    if refine and c.split_misfit > 0 and len(f):
+        # A peak one echo explains badly but two explain well is two echoes;
+        # each CAF's strongest three, except near zero, where the second
+        # component is the cancellation residue (refine_near_zero).
+        js = _top_per_row(rows, pk, 3)
+        js = js[np.abs(f[js]) >= c.near_zero_refine_hz]
+        if len(js):
+            one, two, fs2, p2 = split_two_echoes(spectrum[rows[js]], doppler_hz, f[js], response, c.window_s,
                                                  min_misfit=c.split_misfit)
-            if one > c.split_misfit and two < c.split_gain * one:
-                f[j], pk[j] = fs2[0], p2[0]
-                extra_f.append(fs2[1])
-                extra_p.append(p2[1])
-                extra_n.append(noise_pk[j])
-        if extra_f:
-            f = np.concatenate([f, extra_f])
-            pk = np.concatenate([pk, extra_p])
-            noise_pk = np.concatenate([noise_pk, extra_n])
-    order = np.argsort(pk)[::-1]
-    snr = 10 * np.log10(np.maximum(pk[order], 1e-300) / noise_pk[order])
-    return f[order], snr, noise
+            split = (one > c.split_misfit) & (two < c.split_gain * one)
+            js, fs2, p2 = js[split], fs2[split], p2[split]
+            f[js], pk[js] = fs2[:, 0], p2[:, 0]
+            extra = js
+            extra_f, extra_p = fs2[:, 1], p2[:, 1]
+    out = []
+    for w in range(n_win):
+        mine = rows == w
+        fw, pw, nw = f[mine], pk[mine], noise_pk[mine]
+        if len(extra):
+            ex = rows[extra] == w
+            if ex.any():
+                fw = np.concatenate([fw, extra_f[ex]])
+                pw = np.concatenate([pw, extra_p[ex]])
+                nw = np.concatenate([nw, noise_pk[extra[ex]]])
+        order = np.argsort(pw)[::-1]
+        snr = 10 * np.log10(np.maximum(pw[order], 1e-300) / nw[order])
+        out.append((fw[order], snr, noise[w]))
+    return out

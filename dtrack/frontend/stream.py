@@ -39,7 +39,7 @@ from dtrack.frontend.caf import block_caf, fft_length, taper_window
 from dtrack.frontend.cancel import (block_lag_products_ext, cancelled_block_products, column_set, edge_correction,
                                     edge_corrections, normal_equations_from_blocks, solve_weights)
 from dtrack.frontend.config import FrontendConfig
-from dtrack.frontend.detect import TaperResponse, find_candidates
+from dtrack.frontend.detect import TaperResponse, find_candidates_batch
 from dtrack.frontend.kalman import (DopplerTracker, adaptive_q_hz2_s3, measurement_sigma_hz, rts_smooth,
                                     window_mean_correction_hz)
 from dtrack.io.capture import Capture, read_capture
@@ -103,6 +103,7 @@ class ReceiverFrontend:
         self.taper = taper_window(c.taper, self.W)
         self.doppler = np.fft.fftshift(np.fft.fftfreq(self.nfft, d=c.block_s))
         self.span = np.abs(self.doppler) <= c.doppler_max_hz
+        self._span_hz = self.doppler[self.span]
         self.response = _taper_response(c.taper, self.W, c.block_s, max(4 * c.near_zero_refine_hz, 20.0))
         # First instant whose window starts inside the recording, and the last.
         self.k_first = int(math.ceil(recording.start_s / c.hop_s - 1e-9))
@@ -206,9 +207,25 @@ class ReceiverFrontend:
             gap = bool(self.rec.gaps) and self.rec.touches_gap(end - self.W * self.L - (self.K - 1), end)
             wins.append((qa[sl], xa[sl], edges[j:j + n_bound], gap))
         spectra = self._caf_batch([w for w in wins if not w[3]])
-        it = iter(spectra)
+        it = iter(zip(spectra, self._detect_batch(spectra)))
         for j, (qw, xw, bw, gap) in enumerate(wins):
             self._pending.append((k + j, qw, xw, bw, gap, None if gap else next(it)))
+
+    def _detect_batch(self, spectra):
+        """Per window ``(power, spec)``: the candidates (:func:`find_candidates_batch`,
+        one vectorised call for the batch) and the span's dB rows of the
+        spectrogram, ``(doppler_hz, snr_db, noise, span_db, snr_span_db)``."""
+        if not spectra:
+            return []
+        power = np.stack([p for p, _ in spectra])
+        found = find_candidates_batch(self.doppler, power, self.c, np.stack([sp for _, sp in spectra]),
+                                      self.response)
+        noise = np.stack([nz for _, _, nz in found])
+        floor = np.median(noise, axis=1)
+        p_span = np.maximum(power[:, self.span], 1e-300)
+        span_db = (10 * np.log10(p_span / floor[:, None])).astype(np.float32)
+        snr_span = (10 * np.log10(p_span / noise[:, self.span])).astype(np.float32)
+        return [(f, snr, nz, a, b) for (f, snr, nz), a, b in zip(found, span_db, snr_span)]
 
     def _caf_batch(self, wins):
         """``(power, spec)`` of each window ``(q, x, bounds, gap)``, as :meth:`caf`
@@ -273,14 +290,9 @@ class ReceiverFrontend:
             none = np.zeros(0)
             return InstantResult(t, none, none, np.full(int(self.span.sum()), np.nan, np.float32),
                                  self.tracker.step(t, none, none), gap=True)
-        power, spec = spectra
-        cand_f, cand_snr, noise = find_candidates(self.doppler, power, self.c, spec, self.response)
+        _, (cand_f, cand_snr, _, span_db, snr_span) = spectra
         step = self.tracker.step(t, cand_f, cand_snr)
-        floor = np.median(noise)
-        p_span = np.maximum(power[self.span], 1e-300)
-        span_db = (10 * np.log10(p_span / floor)).astype(np.float32)
-        snr_span = (10 * np.log10(p_span / noise[self.span])).astype(np.float32)
-        return InstantResult(t, cand_f, cand_snr, span_db, step, snr_span, self.doppler[self.span])
+        return InstantResult(t, cand_f, cand_snr, span_db, step, snr_span, self._span_hz)
 
 
 def _solve_batch(A, p):
