@@ -235,6 +235,18 @@ def time_whole_process(tree, capture_dir, out_dir, rounds=1, extra=()):
     return best
 
 
+def without_truth(capture_dir, out_dir):
+    """A copy of a capture folder without its truth.csv: symbolic links to its other files."""
+    out = Path(out_dir)
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    for f in Path(capture_dir).iterdir():
+        if f.name != "truth.csv":
+            (out / f.name).symlink_to(f.resolve())
+    return out
+
+
 def evaluate(capture_dir, result, config):
     info, scenario, sim_cfg = read_sim_info(capture_dir)
     site, flight, _ = scenario.build()
@@ -353,6 +365,10 @@ def main(argv=None):
     p.add_argument("--whole-process", type=int, default=0, metavar="ROUNDS",
                    help="also time the whole dtrack track CAPTURE --dopplers-only process (best of ROUNDS; with "
                         "--compare-tree that tree's too, alternating)")
+    p.add_argument("--whole-without-truth", action="store_true",
+                   help="time the whole process on a copy of the capture without truth.csv (links to the "
+                        "same recordings), as a user's capture: the spectrograms then draw no truth, which "
+                        "needs the scoring and SciPy's statistics")
     p.add_argument("--rss-only", action="store_true", help="skip the flights, only the RSS measurement")
     args = p.parse_args(argv)
     overrides = {}
@@ -397,10 +413,12 @@ def main(argv=None):
                             "speedup_vs_other_tree": round(other["wall_s"] / fe_s, 2)})
             if args.whole_process:
                 trees = [("this", ROOT)] + ([("other", args.compare_tree.resolve())] if args.compare_tree else [])
+                whole_cap = without_truth(cap, args.out / f"{cap.name}_no_truth") if args.whole_without_truth else cap
+                row["whole_capture_has_truth"] = (whole_cap / "truth.csv").exists()
                 got = {}
                 for _ in range(args.whole_process):   # alternating, so both see the same load
                     for name, tree in trees:
-                        one = time_whole_process(tree, cap.resolve(), (args.out / f"whole_{name}").resolve())
+                        one = time_whole_process(tree, whole_cap.resolve(), (args.out / f"whole_{name}").resolve())
                         if name not in got or one["wall_s"] < got[name]["wall_s"]:
                             got[name] = one
                 for name, v in got.items():
