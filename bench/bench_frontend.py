@@ -247,6 +247,44 @@ def without_truth(capture_dir, out_dir):
     return out
 
 
+_IMPORTS = r"""
+import sys, time
+t0 = time.process_time()
+import numpy
+t1 = time.process_time()
+from dtrack.commands import track
+from dtrack.pipeline import track_case
+from dtrack.frontend import process_capture
+from dtrack.io.capture import read_capture
+from sigmf import sigmffile
+t2 = time.process_time()
+from dtrack.plots.spectrogram import plot_spectrogram
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+t3 = time.process_time()
+print(t1 - t0, t2 - t1, t3 - t2)
+"""
+
+
+def import_cpu_s(tree):
+    """CPU seconds of what ``dtrack track CAPTURE --dopplers-only`` imports,
+    from ``tree``, in a fresh interpreter: NumPy; dtrack's command, pipeline,
+    front end and SigMF; matplotlib for the figures."""
+    out = subprocess.run([sys.executable, "-c", _IMPORTS], check=True, capture_output=True, text=True,
+                         cwd=tree).stdout.split()
+    return dict(zip(("numpy", "dtrack_frontend_sigmf", "matplotlib"), (round(float(v), 3) for v in out)))
+
+
+def figures_cpu_s(capture_dir, result, config, out_dir):
+    """CPU seconds (this thread) of the spectrogram PNGs of ``result``, as the
+    whole process draws them (matplotlib already imported)."""
+    from dtrack.plots.spectrogram import write_spectrograms
+    write_spectrograms(out_dir, capture_dir, result, config.window_s)      # imports, font cache
+    t0 = time.thread_time()
+    write_spectrograms(out_dir, capture_dir, result, config.window_s)
+    return time.thread_time() - t0
+
+
 def evaluate(capture_dir, result, config):
     info, scenario, sim_cfg = read_sim_info(capture_dir)
     site, flight, _ = scenario.build()
@@ -428,6 +466,10 @@ def main(argv=None):
                     row[f"whole_{name}_realtime_x"] = round(info["duration_s"] / v["wall_s"], 2)
                 if "other" in got:
                     row["whole_speedup_vs_other_tree"] = round(got["other"]["wall_s"] / got["this"]["wall_s"], 2)
+                row["whole_this_imports_cpu_s"] = import_cpu_s(ROOT)
+                if args.compare_tree:
+                    row["whole_other_imports_cpu_s"] = import_cpu_s(args.compare_tree.resolve())
+                row["figures_cpu_s"] = round(figures_cpu_s(whole_cap, result, config, args.out / "figures"), 3)
                 row["load_avg_1min_after_whole"] = round(os.getloadavg()[0], 2)
             if args.stages:
                 row["stages_ms_per_hop_receiver"] = stage_profile(cap, config)
