@@ -183,6 +183,23 @@ def stage_profile(capture_dir, config):
     return out
 
 
+def profile_frontend(capture_dir, config, n_top):
+    """cProfile of ``process_capture`` in-process (``workers = 1``, BLAS on
+    one thread as in a worker): the ``n_top`` functions of most own time, on
+    stderr.  NumPy ufuncs (``@``, ``*``, ``np.abs``) count as the calling
+    function's own time."""
+    import cProfile
+    import io
+    import pstats
+    from threadpoolctl import threadpool_limits
+    prof = cProfile.Profile()
+    with threadpool_limits(limits=1):
+        prof.runcall(process_capture, capture_dir, dataclasses.replace(config, workers=1))
+    text = io.StringIO()
+    pstats.Stats(prof, stream=text).sort_stats("tottime").print_stats(n_top)
+    print(text.getvalue(), file=sys.stderr)
+
+
 def _cpu_s():
     """CPU seconds of this process and its finished children (the front end's
     worker processes are joined before process_capture returns)."""
@@ -403,6 +420,9 @@ def main(argv=None):
     p.add_argument("--whole-process", type=int, default=0, metavar="ROUNDS",
                    help="also time the whole dtrack track CAPTURE --dopplers-only process (best of ROUNDS; with "
                         "--compare-tree that tree's too, alternating)")
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="also cProfile the front end in-process (workers = 1) on each capture and print the N "
+                        "functions of most own time to stderr (docs/roofline.md)")
     p.add_argument("--whole-without-truth", action="store_true",
                    help="time the whole process on a copy of the capture without truth.csv (links to the "
                         "same recordings), as a user's capture: the spectrograms then draw no truth, which "
@@ -471,6 +491,8 @@ def main(argv=None):
                     row["whole_other_imports_cpu_s"] = import_cpu_s(args.compare_tree.resolve())
                 row["figures_cpu_s"] = round(figures_cpu_s(whole_cap, result, config, args.out / "figures"), 3)
                 row["load_avg_1min_after_whole"] = round(os.getloadavg()[0], 2)
+            if args.profile:
+                profile_frontend(cap, config, args.profile)
             if args.stages:
                 row["stages_ms_per_hop_receiver"] = stage_profile(cap, config)
                 row["kernel_limits"] = kernel_limits()

@@ -182,3 +182,26 @@ def test_two_echo_searches_at_once_equal_one_by_one():
     for m in range(len(f0s)):
         np.testing.assert_allclose([fz[m], share[m]], refine_near_zero(specs[m], dop, f0s[m], resp, n * dt),
                                    rtol=1e-9, atol=1e-9)
+
+
+def test_one_figure_for_every_receiver_draws_what_a_fresh_figure_draws(tmp_path):
+    """The spectrograms share one figure (issue 14); each PNG is pixel for
+    pixel what a figure of its own gives, whatever was drawn before it."""
+    from PIL import Image
+
+    from dtrack.frontend.stream import Spectrogram
+    from dtrack.plots.spectrogram import SpectrogramFigure, plot_spectrogram
+    rng = np.random.default_rng(0)
+    t, f = 0.25 + 0.05 * np.arange(150), np.linspace(-150, 150, 301)
+    loud = Spectrogram(t, f, rng.exponential(5, (150, 301)).astype(np.float32))
+    short = Spectrogram(t[:100], f, 3 * rng.exponential(5, (100, 301)).astype(np.float32))
+    empty = Spectrogram(np.zeros(0), f, np.zeros((0, 301)))
+    none = (np.zeros(0), np.zeros(0))
+    cases = [(loud, (t[::3], 20 - t[::3]), (t, 20 - t), "a", (t, 20.5 - t)), (short, none, (t, 20 - t), "b", None),
+             (empty, None, None, "c", None), (loud, (t[::3], 20 - t[::3]), (t, 20 - t), "a", (t, 20.5 - t))]
+    shared = SpectrogramFigure()
+    for j, (spec, det, smooth, rid, truth) in enumerate(cases):
+        shared.draw(tmp_path / f"shared{j}.png", spec, det, smooth, rid, truth)
+        plot_spectrogram(tmp_path / f"own{j}.png", spec, det, smooth, rid, truth)
+        a, b = (np.asarray(Image.open(tmp_path / f"{w}{j}.png")) for w in ("shared", "own"))
+        assert a.shape == b.shape and np.array_equal(a, b), rid

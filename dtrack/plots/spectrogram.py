@@ -7,6 +7,73 @@ import numpy as np
 from dtrack.io.atomic import save_figure
 
 
+class SpectrogramFigure:
+    """One figure that draws every receiver's time-Doppler map in turn.
+
+    Building a matplotlib figure (axes, colour bar, tick objects, text
+    layouts) costs about as much as drawing it; the receivers of a capture
+    share their axes' extents, so one figure is built and only its image,
+    lines, limits and title change from one receiver to the next (issue 14:
+    the figures cost less than the processing).  A bare ``Figure`` on the
+    Agg canvas: no pyplot (its import and figure manager cost as much
+    again); fixed margins instead of ``tight_layout`` (which draws the whole
+    figure once more to measure it); fast PNG compression.
+    """
+
+    def __init__(self):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        self.fig = Figure(figsize=(9, 5), dpi=110)
+        FigureCanvasAgg(self.fig)
+        self.ax = ax = self.fig.add_subplot()
+        self.fig.subplots_adjust(left=0.08, right=0.95, bottom=0.1, top=0.93)
+        self.image = None
+        self.truth, = ax.plot([], [], "--", color="white", lw=1.0, label="truth (window mean)")
+        self.detections, = ax.plot([], [], ".", color="red", ms=2.5, label="detections")
+        self.smoothed, = ax.plot([], [], ".", color="orange", ms=1.5, label="smoothed track")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel("bistatic Doppler (Hz)")
+
+    def draw(self, path_png, spectrogram, detections, smoothed, receiver_id, truth_doppler=None):
+        """Draw one receiver's map with its Dopplers on top into ``path_png``
+        (the parameters of :func:`plot_spectrogram`)."""
+        s, ax = spectrogram, self.ax
+        if not len(s.t_s) and self.image is not None:   # no map, so no colour bar: a figure of its own
+            SpectrogramFigure().draw(path_png, spectrogram, detections, smoothed, receiver_id, truth_doppler)
+            return
+        if len(s.t_s):
+            dt = s.t_s[1] - s.t_s[0] if len(s.t_s) > 1 else 0.05
+            df = s.doppler_hz[1] - s.doppler_hz[0]
+            extent = (s.t_s[0] - dt / 2, s.t_s[-1] + dt / 2, s.doppler_hz[0] - df / 2, s.doppler_hz[-1] + df / 2)
+            vmax = max(float(np.nanpercentile(s.power_db, 99.9)), 10.0)
+            if self.image is None:
+                self.image = ax.imshow(s.power_db.T, origin="lower", aspect="auto", extent=extent,
+                                       cmap="viridis", vmin=0.0, vmax=vmax, interpolation="nearest")
+                self.fig.colorbar(self.image, ax=ax, label="CAF power over noise floor (dB)", fraction=0.05,
+                                  pad=0.01)
+            else:
+                self.image.set_data(s.power_db.T)
+                self.image.set_extent(extent)
+                self.image.set_clim(0.0, vmax)
+        shown = []
+        for line, data in ((self.truth, truth_doppler), (self.detections, detections), (self.smoothed, smoothed)):
+            have = data is not None and len(data[0]) > 0 and (line is not self.truth or truth_doppler is not None)
+            line.set_data(data[0] if have else [], data[1] if have else [])
+            line.set_visible(have)
+            if have:
+                shown.append(line)
+        ax.relim(visible_only=True)
+        ax.autoscale_view()
+        ax.set_title(f"receiver {receiver_id}: time-Doppler map")
+        if len(s.doppler_hz):
+            ax.set_ylim(s.doppler_hz[0], s.doppler_hz[-1])
+        if ax.get_legend() is not None:
+            ax.get_legend().remove()
+        ax.legend(handles=shown, loc="upper right", fontsize=8, framealpha=0.6)
+        save_figure(self.fig, path_png, pil_kwargs={"compress_level": 1})
+
+
 def plot_spectrogram(path_png, spectrogram, detections, smoothed, receiver_id, truth_doppler=None):
     """Draw one receiver's time-Doppler map with its Dopplers on top.
 
@@ -24,40 +91,7 @@ def plot_spectrogram(path_png, spectrogram, detections, smoothed, receiver_id, t
     truth_doppler : (t_s, doppler_hz) arrays, optional
         True window-mean Doppler, drawn dashed.
     """
-    # A bare Figure on the Agg canvas: no pyplot (its import and figure
-    # manager cost about as much as drawing the figure).
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    s = spectrogram
-    # Fixed margins instead of tight_layout (which draws the whole figure once
-    # more to measure it), fast PNG compression: the three figures of a
-    # capture cost less than its processing (issue 14).
-    fig = Figure(figsize=(9, 5), dpi=110)
-    FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
-    fig.subplots_adjust(left=0.08, right=0.95, bottom=0.1, top=0.93)
-    if len(s.t_s):
-        dt = s.t_s[1] - s.t_s[0] if len(s.t_s) > 1 else 0.05
-        df = s.doppler_hz[1] - s.doppler_hz[0]
-        extent = (s.t_s[0] - dt / 2, s.t_s[-1] + dt / 2, s.doppler_hz[0] - df / 2, s.doppler_hz[-1] + df / 2)
-        vmax = float(np.nanpercentile(s.power_db, 99.9))
-        im = ax.imshow(s.power_db.T, origin="lower", aspect="auto", extent=extent, cmap="viridis",
-                       vmin=0.0, vmax=max(vmax, 10.0), interpolation="nearest")
-        fig.colorbar(im, ax=ax, label="CAF power over noise floor (dB)", fraction=0.05, pad=0.01)
-    if truth_doppler is not None:
-        ax.plot(truth_doppler[0], truth_doppler[1], "--", color="white", lw=1.0, label="truth (window mean)")
-    if detections is not None and len(detections[0]):
-        ax.plot(detections[0], detections[1], ".", color="red", ms=2.5, label="detections")
-    if smoothed is not None and len(smoothed[0]):
-        ax.plot(smoothed[0], smoothed[1], ".", color="orange", ms=1.5, label="smoothed track")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("bistatic Doppler (Hz)")
-    ax.set_title(f"receiver {receiver_id}: time-Doppler map")
-    if len(s.doppler_hz):
-        ax.set_ylim(s.doppler_hz[0], s.doppler_hz[-1])
-    ax.legend(loc="upper right", fontsize=8, framealpha=0.6)
-    save_figure(fig, path_png, pil_kwargs={"compress_level": 1})
+    SpectrogramFigure().draw(path_png, spectrogram, detections, smoothed, receiver_id, truth_doppler)
 
 
 def write_spectrograms(out_dir, capture_dir, result, window_s, protected=()):
@@ -90,6 +124,7 @@ def write_spectrograms(out_dir, capture_dir, result, window_s, protected=()):
     taken = set()
     if not isinstance(out_dir, OutputSet):
         Path(out_dir).mkdir(parents=True, exist_ok=True)
+    figure = SpectrogramFigure()
     for i, rid in enumerate(site.receiver_ids):
         spec = result.spectrogram[rid]
         td = None
@@ -104,6 +139,6 @@ def write_spectrograms(out_dir, capture_dir, result, window_s, protected=()):
         else:
             path = final = Path(out_dir) / name
             check_not_input(path, protected)
-        plot_spectrogram(path, spec, result.raw.for_receiver(rid), result.measurements.for_receiver(rid), rid, td)
+        figure.draw(path, spec, result.raw.for_receiver(rid), result.measurements.for_receiver(rid), rid, td)
         written.append(str(final))
     return written
