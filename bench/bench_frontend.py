@@ -163,10 +163,12 @@ def stage_profile(capture_dir, config):
                 acc[label] += time.thread_time() - t0
                 cnt[label] += 1
         setattr(owner, name, timed)
+    # detection: the batched stage, or in an older tree (--compare-tree) its per-instant call
+    detect = (S.ReceiverFrontend, "_detect_batch") if hasattr(S.ReceiverFrontend, "_detect_batch") else (S, "find_candidates")
     for owner, name, label in ((Recording, "read_into", "read ci16"), (S, "block_lag_products_ext", "lag products"),
                                (S, "edge_corrections", "edge terms"), (S.ReceiverFrontend, "_caf_batch",
                                                                      "solve + z + FFT"),
-                               (S.ReceiverFrontend, "_detect_batch", "CFAR + peaks"), (S.DopplerTracker, "step", "tracker"),
+                               (*detect, "CFAR + peaks"), (S.DopplerTracker, "step", "tracker"),
                                (S, "_smooth_receiver", "smoother"), (S.ReceiverFrontend, "process", "per hop, all")):
         wrap(owner, name, label)
     try:
