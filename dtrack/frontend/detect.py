@@ -13,6 +13,11 @@ block-sum CAF is periodic in Doppler).  For independent exponential cells
 Sub-bin refinement: the three spectrum samples around a peak are fitted by a
 parabola in log power (a Gaussian in power), whose vertex is the estimate;
 with a Hann taper and 4x zero padding its bias is below 0.01 of a bin.
+
+The streaming front end detects the CAFs of a batch of hops together
+(:func:`find_candidates_batch`: each stage one vectorised call for all of
+them, the per-peak fits :func:`refine_near_zero` and :func:`split_two_echoes`
+over all peaks at once); :func:`find_candidates` is the batch of one.
 """
 
 from __future__ import annotations
