@@ -163,10 +163,12 @@ def stage_profile(capture_dir, config):
                 acc[label] += time.thread_time() - t0
                 cnt[label] += 1
         setattr(owner, name, timed)
+    # detection: the batched stage, or in an older tree (--compare-tree) its per-instant call
+    detect = (S.ReceiverFrontend, "_detect_batch") if hasattr(S.ReceiverFrontend, "_detect_batch") else (S, "find_candidates")
     for owner, name, label in ((Recording, "read_into", "read ci16"), (S, "block_lag_products_ext", "lag products"),
                                (S, "edge_corrections", "edge terms"), (S.ReceiverFrontend, "_caf_batch",
                                                                      "solve + z + FFT"),
-                               (S, "find_candidates", "CFAR + peaks"), (S.DopplerTracker, "step", "tracker"),
+                               (*detect, "CFAR + peaks"), (S.DopplerTracker, "step", "tracker"),
                                (S, "_smooth_receiver", "smoother"), (S.ReceiverFrontend, "process", "per hop, all")):
         wrap(owner, name, label)
     try:
@@ -181,6 +183,23 @@ def stage_profile(capture_dir, config):
     out["whole run"] = round(1e3 * total / hops, 4)
     out["hop_receivers"] = hops
     return out
+
+
+def profile_frontend(capture_dir, config, n_top):
+    """cProfile of ``process_capture`` in-process (``workers = 1``, BLAS on
+    one thread as in a worker): the ``n_top`` functions of most own time, on
+    stderr.  NumPy ufuncs (``@``, ``*``, ``np.abs``) count as the calling
+    function's own time."""
+    import cProfile
+    import io
+    import pstats
+    from threadpoolctl import threadpool_limits
+    prof = cProfile.Profile()
+    with threadpool_limits(limits=1):
+        prof.runcall(process_capture, capture_dir, dataclasses.replace(config, workers=1))
+    text = io.StringIO()
+    pstats.Stats(prof, stream=text).sort_stats("tottime").print_stats(n_top)
+    print(text.getvalue(), file=sys.stderr)
 
 
 def _cpu_s():
@@ -233,6 +252,56 @@ def time_whole_process(tree, capture_dir, out_dir, rounds=1, extra=()):
         if best is None or wall < best["wall_s"]:
             best = {"wall_s": wall, "cpu_s": cpu, "frontend_s": fe}
     return best
+
+
+def without_truth(capture_dir, out_dir):
+    """A copy of a capture folder without its truth.csv: symbolic links to its other files."""
+    out = Path(out_dir)
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    for f in Path(capture_dir).iterdir():
+        if f.name != "truth.csv":
+            (out / f.name).symlink_to(f.resolve())
+    return out
+
+
+_IMPORTS = r"""
+import sys, time
+t0 = time.process_time()
+import numpy
+t1 = time.process_time()
+from dtrack.commands import track
+from dtrack.pipeline import track_case
+from dtrack.frontend import process_capture
+from dtrack.io.capture import read_capture
+from sigmf import sigmffile
+t2 = time.process_time()
+from dtrack.plots.spectrogram import plot_spectrogram
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+t3 = time.process_time()
+print(t1 - t0, t2 - t1, t3 - t2)
+"""
+
+
+def import_cpu_s(tree):
+    """CPU seconds of what ``dtrack track CAPTURE --dopplers-only`` imports,
+    from ``tree``, in a fresh interpreter: NumPy; dtrack's command, pipeline,
+    front end and SigMF; matplotlib for the figures."""
+    out = subprocess.run([sys.executable, "-c", _IMPORTS], check=True, capture_output=True, text=True,
+                         cwd=tree).stdout.split()
+    return dict(zip(("numpy", "dtrack_frontend_sigmf", "matplotlib"), (round(float(v), 3) for v in out)))
+
+
+def figures_cpu_s(capture_dir, result, config, out_dir):
+    """CPU seconds (this thread) of the spectrogram PNGs of ``result``, as the
+    whole process draws them (matplotlib already imported)."""
+    from dtrack.plots.spectrogram import write_spectrograms
+    write_spectrograms(out_dir, capture_dir, result, config.window_s)      # imports, font cache
+    t0 = time.thread_time()
+    write_spectrograms(out_dir, capture_dir, result, config.window_s)
+    return time.thread_time() - t0
 
 
 def evaluate(capture_dir, result, config):
@@ -353,6 +422,13 @@ def main(argv=None):
     p.add_argument("--whole-process", type=int, default=0, metavar="ROUNDS",
                    help="also time the whole dtrack track CAPTURE --dopplers-only process (best of ROUNDS; with "
                         "--compare-tree that tree's too, alternating)")
+    p.add_argument("--profile", type=int, default=0, metavar="N",
+                   help="also cProfile the front end in-process (workers = 1) on each capture and print the N "
+                        "functions of most own time to stderr (docs/roofline.md)")
+    p.add_argument("--whole-without-truth", action="store_true",
+                   help="time the whole process on a copy of the capture without truth.csv (links to the "
+                        "same recordings), as a user's capture: the spectrograms then draw no truth, which "
+                        "needs the scoring and SciPy's statistics")
     p.add_argument("--rss-only", action="store_true", help="skip the flights, only the RSS measurement")
     args = p.parse_args(argv)
     overrides = {}
@@ -397,10 +473,12 @@ def main(argv=None):
                             "speedup_vs_other_tree": round(other["wall_s"] / fe_s, 2)})
             if args.whole_process:
                 trees = [("this", ROOT)] + ([("other", args.compare_tree.resolve())] if args.compare_tree else [])
+                whole_cap = without_truth(cap, args.out / f"{cap.name}_no_truth") if args.whole_without_truth else cap
+                row["whole_capture_has_truth"] = (whole_cap / "truth.csv").exists()
                 got = {}
                 for _ in range(args.whole_process):   # alternating, so both see the same load
                     for name, tree in trees:
-                        one = time_whole_process(tree, cap.resolve(), (args.out / f"whole_{name}").resolve())
+                        one = time_whole_process(tree, whole_cap.resolve(), (args.out / f"whole_{name}").resolve())
                         if name not in got or one["wall_s"] < got[name]["wall_s"]:
                             got[name] = one
                 for name, v in got.items():
@@ -410,7 +488,13 @@ def main(argv=None):
                     row[f"whole_{name}_realtime_x"] = round(info["duration_s"] / v["wall_s"], 2)
                 if "other" in got:
                     row["whole_speedup_vs_other_tree"] = round(got["other"]["wall_s"] / got["this"]["wall_s"], 2)
+                row["whole_this_imports_cpu_s"] = import_cpu_s(ROOT)
+                if args.compare_tree:
+                    row["whole_other_imports_cpu_s"] = import_cpu_s(args.compare_tree.resolve())
+                row["figures_cpu_s"] = round(figures_cpu_s(whole_cap, result, config, args.out / "figures"), 3)
                 row["load_avg_1min_after_whole"] = round(os.getloadavg()[0], 2)
+            if args.profile:
+                profile_frontend(cap, config, args.profile)
             if args.stages:
                 row["stages_ms_per_hop_receiver"] = stage_profile(cap, config)
                 row["kernel_limits"] = kernel_limits()
