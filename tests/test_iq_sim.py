@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,9 +10,10 @@ import pytest
 from dtrack.frontend.caf import zero_delay_caf
 from dtrack.frontend.cancel import cancel_clutter
 from dtrack.io.capture import read_capture
+from dtrack.io.tables import read_detections, read_truths
 from dtrack.sim import Scenario
 from dtrack.sim.doppler import mean_dopplers_hz
-from dtrack.sim.iq import SYMBOL_START_S, IqSimConfig, LteLikeSource, write_iq_capture
+from dtrack.sim.iq import SYMBOL_START_S, IqScene, IqSimConfig, LteLikeSource, write_iq_capture
 
 
 def test_synthesis_equals_ifft_ofdm():
@@ -139,3 +141,93 @@ def test_simulate_script_iq_level(tmp_path):
     bad = subprocess.run([sys.executable, str(root / "scripts" / "simulate.py"), "--level", "iq", "--out",
                           str(tmp_path / "bad"), "--sample-rate-hz", "1001"], capture_output=True, text=True)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "sample_rate_hz" in bad.stderr
+
+
+# ------------------------------------------------------------------ movers
+
+def test_config_movers_keep_the_old_samples(tmp_path):
+    """The drone with no mover, a car and a person (IqSimConfig.mover) are one list of Movers
+    now: the surveillance samples equal those the code wrote before (pinned at 200 random
+    indices per receiver, cf32, written by the single-mover simulator of commit 4cad9fd)."""
+    pin = np.load(Path(__file__).parent / "data" / "iq_movers_pin.npz")
+    for mover, start in (("none", -1.0), ("car", 0.2), ("person", -1.0)):
+        out = tmp_path / mover
+        cfg = IqSimConfig(sample_rate_hz=40e3, duration_s=1.5, mover=mover, mover_start_s=start,
+                          datatype="cf32_le", mover_snr_db=0.0, echo_snr_db=-10.0)
+        write_iq_capture(out, Scenario("V", "paper", seed=5), cfg)
+        for rec in read_capture(out).recordings:
+            idx = pin[f"{mover}/{rec.receiver_id}/index"]
+            surv = rec.read(0, rec.n_samples)[1][idx]
+            # the echoes are about 1 (car, person: 0 dB) and 0.3 (drone); the samples about 100
+            np.testing.assert_allclose(surv, pin[f"{mover}/{rec.receiver_id}/surv"], rtol=0, atol=1e-3,
+                                       err_msg=f"{mover} {rec.receiver_id}")
+        truths = read_truths(out / "truths.csv")
+        assert len(truths) == (1 if mover == "none" else 2)
+
+
+@pytest.fixture(scope="module")
+def walker_car_capture(tmp_path_factory):
+    from dtrack.frontend import FrontendConfig
+    from dtrack.pipeline import run_frontend_outputs
+    root = tmp_path_factory.mktemp("walker_car")
+    fs = 100e3
+    # the default per-sample SNR scaled to keep the integrated SNR of 2.5 MS/s
+    cfg = IqSimConfig(sample_rate_hz=fs, duration_s=3.0, echo_snr_db=-30 + 10 * np.log10(2.5e6 / fs),
+                      datatype="cf32_le")
+    info = write_iq_capture(root / "capture", IqScene("walker-car", 3), cfg)
+    fe = FrontendConfig(workers=1)
+    run_frontend_outputs(root / "capture", root / "out", fe, plots=False)
+    return root, info, fe
+
+
+def test_scene_capture_holds_every_movers_echo(walker_car_capture):
+    """detections.csv of the front end on an IQ walker-car capture holds each mover's Doppler at
+    each receiver, against dtrack.sim.doppler.mean_dopplers_hz on make_scene's movers.
+
+    Tolerance: half the Doppler resolution 1/T of the window, 1/(2T).  Instants counted: the
+    whole window in view, the mover at least 2/T (the Hann taper's first null) from every other
+    mover's Doppler (closer, two echoes are one peak), and |f| at least near_zero_refine_hz +
+    1/(2T) (nearer zero the front end fits one echo and the cancellation residue)."""
+    from dtrack.io.site import read_site
+    from dtrack.sim.movers import make_scene
+    root, info, fe = walker_car_capture
+    site = read_site(root / "capture" / "site.json")
+    _, movers, _ = make_scene("walker-car", 3, duration_s=info["duration_s"])
+    assert [m["kind"] for m in info["movers"]] == ["drone", "walker", "car"]
+    det = read_detections(root / "out" / "detections.csv", site.receiver_ids)
+    T = fe.window_s
+    tol_hz = 0.5 / T
+    for j, m in enumerate(movers):
+        checked = 0
+        for i, rid in enumerate(site.receiver_ids):
+            t, f, _ = det.for_receiver(rid)
+            inst = np.unique(t)
+            truth = np.array([mean_dopplers_hz(site, mv.path, inst, T)[i] for mv in movers])
+            sep = np.min(np.abs(np.delete(truth, j, axis=0) - truth[j]), axis=0)
+            usable = (m.in_view(inst - T / 2) & m.in_view(inst + T / 2) & (sep >= 2 / T)
+                      & (np.abs(truth[j]) >= fe.near_zero_refine_hz + tol_hz)
+                      & (np.abs(truth[j]) <= fe.doppler_max_hz - tol_hz))
+            if usable.sum() < 10:
+                continue
+            err = np.array([np.min(np.abs(f[t == s] - truth[j, k])) for k, s in enumerate(inst)])
+            assert np.mean(err[usable] < tol_hz) > 0.8, (m.kind, rid, np.median(err[usable]))
+            checked += 1
+        assert checked >= 2, m.kind          # every mover seen at two receivers at least
+    truths = read_truths(root / "capture" / "truths.csv")
+    for j, m in enumerate(movers):
+        np.testing.assert_allclose(truths[j].position_m, m.path.position_at(truths[j].t_s), atol=1e-5)
+
+
+def test_simulate_command_iq_scene(tmp_path, capsys):
+    """`dtrack simulate --level iq --scene two-drones`: the scene's movers in sim.json and truths.csv."""
+    from dtrack.commands.simulate import main
+    out = tmp_path / "cap"
+    main(["--level", "iq", "--scene", "two-drones", "--seed", "4", "--out", str(out), "--sample-rate-hz", "40000",
+          "--duration-s", "1", "--datatype", "ci8", "--no-progress"])
+    info = json.loads((out / "sim.json").read_text())
+    assert info["scene"] == {"scene": "two-drones", "seed": 4, "layout": "paper"} and info["config"]["mover"] == "none"
+    assert [m["kind"] for m in info["movers"]] == ["drone", "drone"]
+    truths = read_truths(out / "truths.csv")
+    assert set(truths) == {0, 1} and np.all(np.diff(truths[1].t_s) > 0)
+    np.testing.assert_allclose(read_truths(out / "truths.csv")[0].position_m[:, :2],
+                               np.loadtxt(out / "truth.csv", delimiter=",", skiprows=1)[:, 1:3], atol=1e-5)

@@ -1,8 +1,11 @@
 """Simulate a case folder: ``dtrack simulate --level doppler --flight V --seed 1 --out DIR``.
 
 ``--level iq`` writes a capture instead (site.json, one 2-channel SigMF
-recording per receiver, truth.csv, sim.json); its parameters are the
-``IQ level`` flags or the keys of an ``[iq]`` table of a ``--config`` file."""
+recording per receiver, truth.csv, truths.csv, sim.json); its parameters are the
+``IQ level`` flags or the keys of an ``[iq]`` table of a ``--config`` file.
+With ``--scene`` its movers are that scene's (``dtrack.sim.movers``; the
+same scenes as ``--level detections``), else the drone of ``--flight`` and
+``--mover``."""
 
 from __future__ import annotations
 
@@ -28,8 +31,11 @@ def build_parser(prog: str | None = None) -> ArgumentParser:
                         "detections: a scene with several movers (--scene): detections.csv with misses and "
                         "false alarms, truth.csv (the drone) and truths.csv (every mover)")
     from dtrack.sim.movers import SCENES
-    p.add_argument("--scene", choices=SCENES, default="walker-car",
-                   help="--level detections: the movers (dtrack.sim.movers; default walker-car); its length is --duration-s (0: 25 s)")
+    p.add_argument("--scene", choices=SCENES, default=None,
+                   help="the movers (dtrack.sim.movers) and their site (--site) and flight (--seed); its length "
+                        "is --duration-s (0: 25 s).  --level detections: default walker-car; --level iq: "
+                        "default none (the drone of --flight, and --mover); the drone's per-sample SNR is "
+                        "--echo-snr-db and each other mover's is the scene's relative to the drone's")
     p.add_argument("--false-alarms", type=float, default=0.3,
                    help="--level detections: false alarms per receiver and instant (default 0.3)")
     p.add_argument("--drone-miss", type=float, default=0.08,
@@ -138,12 +144,17 @@ def main(argv: list[str] | None = None, prog: str | None = None):
         sim = DetectionSimConfig(window_s=args.window_s, hop_s=args.hop_s, noise_hz=args.noise_hz,
                                  false_alarms_per_instant=args.false_alarms)
         with OutputSet(args.out) as outputs:
-            info = write_scene_case(outputs.root, args.scene, args.seed, sim, layout=args.site,
+            info = write_scene_case(outputs.root, args.scene or "walker-car", args.seed, sim, layout=args.site,
                                     duration_s=config.duration_s or 25.0, drone_miss=args.drone_miss)
         info["case"] = str(args.out)
         print(json.dumps(info))
         return
     scenario = Scenario(args.flight, args.site, args.seed, args.altitude_m, args.speed_mps, args.dynamics)
+    if args.level == "iq" and args.scene is not None:
+        from dtrack.sim.iq import IqScene
+        scenario = IqScene(args.scene, args.seed, args.site)
+    elif args.scene is not None:
+        raise OutputError("--scene needs --level iq or --level detections")
     if args.level == "iq":
         with OutputSet(args.out) as outputs:
             info = write_iq_capture(outputs.root, scenario, config, progress=not args.no_progress)

@@ -18,15 +18,30 @@ Signal model of receiver ``i`` (capture clock ``t``, transmitted baseband
     surv(t) = a_leak x(t - tau_d)                      leaked direct path
             + sum_c a_c x(t - tau_d - d_c / fs)         static clutter
             + a_f g(t) x(t - tau_d - d_f / fs)          fluctuating clutter
-            + a_e(t) x(t - tau_e) exp(-j 2 pi R_e(t) / lam)   drone echo
-            + a_m(t) x(t - tau_m) exp(-j 2 pi R_m(t) / lam)   second mover
+            + sum_m a_m(t) x(t - tau_m) exp(-j 2 pi R_m(t) / lam)   every mover
             + n_surv
     both channels * exp(j 2 pi df_i t)                  one oscillator
 
-with ``tau_d = |t_x - r| / c`` and ``R_e(t)`` the exact bistatic path length
-of the drone (:func:`dtrack.geometry.bistatic_range_m` on
-:meth:`Trajectory.position_at`, sampled every 0.1 ms and linearly
-interpolated: the error is below 1e-8 m).  The echo phase
+with ``tau_d = |t_x - r| / c`` and ``R_m(t)`` the exact bistatic path length
+of mover ``m`` (:func:`dtrack.geometry.bistatic_range_m` on its path's
+``position_at``, sampled every 0.1 ms and linearly interpolated: the error
+is below 1e-8 m).
+
+The movers are a list of :class:`dtrack.sim.movers.Mover` (``movers[0]``
+the drone, the one of ``truth.csv``): each has its own SNR per receiver,
+its time in view and the same range law.  Its amplitude is ``a_m(t) =
+10^(snr_m,i / 20) g_m(t) L_m,i(t) / rms(L_m,i)``, with ``L = 1 / (R_tx
+R_rx)`` (``echo_range_law``) normalised over the time it is in view and
+``g_m`` a 0.5 s raised-cosine fade in and out at its ``t_start_s`` and
+``t_end_s`` (none at an infinite end).  Without a scene the list is the
+drone (``echo_snr_db``, always in view) and ``mover`` (a car or a person,
+``mover_snr_db``, from ``mover_start_s``): :func:`config_movers`.  With a
+scene (:class:`IqScene`, the scenes of :func:`dtrack.sim.movers.make_scene`)
+each mover's SNR is the scene's relative to the drone's at that receiver,
+on top of ``echo_snr_db`` (:func:`scene_movers`), so a walker the scene
+makes 6 dB stronger than the drone at a receiver is 6 dB stronger here.
+``truths.csv`` (every mover while in view, :func:`dtrack.sim.movers.truths_of`)
+is written beside ``truth.csv``.  The echo phase
 ``exp(-j 2 pi R/lam)`` gives the Doppler ``-(1/lam) dR/dt`` of the contract.
 The echo's envelope delay is held constant over a chunk (0.1 s; it moves by a
 few ns, 1 % of a sample).  Static clutter sits on the sample grid (integer
@@ -41,6 +56,7 @@ reference direct-path-to-noise 50 dB, leaked direct path 40 dB, static clutter
 Gaussian spectrum 0.3 Hz wide, drone echo -30 dB on average over the flight
 (scaled along the flight by the bistatic radar law ``1 / (R_tx R_rx)``),
 second mover (a car passing at 10 m/s) 10 dB stronger than the drone,
+a 0.5 s fade at a mover's entry and exit,
 oscillator offsets within +-1 ppm, start times within 20 ms.
 """
 
@@ -48,7 +64,7 @@ from __future__ import annotations
 
 import json
 from fractions import Fraction
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -60,6 +76,7 @@ from dtrack.io.capture import RecordingWriter, format_utc_datetime
 from dtrack.io.atomic import write_text_atomic
 from dtrack.io.site import write_site
 from dtrack.sim.doppler import truth_of
+from dtrack.sim.movers import Mover, make_scene, truths_of
 from dtrack.sim.scenarios import Scenario
 
 #: LTE numerology (normal cyclic prefix).
@@ -91,7 +108,7 @@ class IqSimConfig:
                                          "sample rate (2.4 MHz = 160 subcarriers at the default 2.5 MS/s); at "
                                          "least two subcarriers.", unit="Hz", ge=30e3)
     datatype: str = param("ci16_le", "Sample format of the recordings.", choices=DATATYPES)
-    duration_s: float = param(0.0, "Length of the recordings (0: the flight's duration).", unit="s", ge=0)
+    duration_s: float = param(0.0, "Length of the recordings (0: the flight's duration; a scene's: 25 s).", unit="s", ge=0)
     ref_dnr_db: float = param(50.0, "Direct path to noise in the reference channel.", unit="dB")
     leak_dnr_db: float = param(40.0, "Leaked direct path to noise in the surveillance channel.", unit="dB")
     clutter_cnr_db: float = param(30.0, "Static clutter to noise in the surveillance channel, all paths "
@@ -105,7 +122,7 @@ class IqSimConfig:
     fluct_bandwidth_hz: float = param(0.3, "Standard deviation of the fluctuating clutter's Gaussian Doppler "
                                       "spectrum.", unit="Hz", ge=0)
     echo_snr_db: float = param(-30.0, "Drone echo to noise, mean power over the flight.", unit="dB")
-    echo_range_law: bool = param(True, "Scale the echo amplitude along the flight by 1 / (R_tx R_rx).")
+    echo_range_law: bool = param(True, "Scale every echo's amplitude along its path by 1 / (R_tx R_rx).")
     mover: str = param("car", "Second unwanted mover: none, car (10 m/s along a road 30 m south of the area, "
                        "ground level) or person (1.4 m/s, 25 m north).", choices=MOVERS)
     mover_snr_db: float = param(-20.0, "Mover echo to noise, mean over its passage.", unit="dB")
@@ -310,23 +327,146 @@ class LteLikeSource:
 
 # ------------------------------------------------------------------- movers
 
-def mover_trajectory(kind: str, duration_s: float):
-    """Path of the second mover: ``(position_at(t) -> (..., 3), t_start, t_end)``
-    in mover-local time (0 when it enters the scene)."""
-    if kind == "car":
-        start, vel = np.array([-60.0, -30.0, 1.0]), np.array([10.0, 0.0, 0.0])
-        length = 12.0
-    elif kind == "person":
-        start, vel = np.array([-14.0, 25.0, 1.2]), np.array([1.4, 0.0, 0.0])
-        length = 20.0
-    else:
-        raise ValueError(f"unknown mover {kind!r}; choose from {', '.join(MOVERS)}")
-    length = min(length, duration_s)
+@dataclass(frozen=True)
+class StraightPath:
+    """A mover at constant velocity for ``length_s`` from ``t_enter_s``, standing still before and after.
 
-    def position_at(t):
-        t = np.asarray(t, dtype=float)
-        return start + np.clip(t, 0.0, length)[..., None] * vel
-    return position_at, length
+    The path of the simulator's own second mover (``IqSimConfig.mover``):
+    ``p(t) = start_m + clip(t - t_enter_s, 0, length_s) velocity_mps``; it
+    is defined at every time (``duration_s`` is infinite).
+    """
+
+    start_m: tuple
+    velocity_mps: tuple
+    t_enter_s: float
+    length_s: float
+    duration_s: float = np.inf
+
+    def position_at(self, t_s):
+        """Position (..., 3) at times ``t_s``, m."""
+        t = np.asarray(t_s, dtype=float)
+        return np.asarray(self.start_m) + np.clip(t - self.t_enter_s, 0.0, self.length_s)[..., None] * \
+            np.asarray(self.velocity_mps)
+
+
+#: The simulator's own second movers: start (m), velocity (m/s) and time in view (s).
+_MOVER_PATHS = {"car": ((-60.0, -30.0, 1.0), (10.0, 0.0, 0.0), 12.0),
+                "person": ((-14.0, 25.0, 1.2), (1.4, 0.0, 0.0), 20.0)}
+
+
+def _mover_path(kind: str, duration_s: float, t_enter_s: float = 0.0) -> StraightPath:
+    if kind not in _MOVER_PATHS:
+        raise ValueError(f"unknown mover {kind!r}; choose from {', '.join(MOVERS)}")
+    start, vel, length = _MOVER_PATHS[kind]
+    return StraightPath(start, vel, t_enter_s, min(length, duration_s))
+
+
+def mover_trajectory(kind: str, duration_s: float):
+    """Path of the second mover: ``(position_at(t) -> (..., 3), length_s)``
+    in mover-local time (0 when it enters the scene)."""
+    path = _mover_path(kind, duration_s)
+    return path.position_at, path.length_s
+
+
+def config_movers(flight, config: IqSimConfig, duration_s: float, n_receivers: int) -> list:
+    """The movers of a capture without a scene: the drone, then ``config.mover`` unless none.
+
+    The drone (``echo_snr_db`` at every receiver) is in view throughout (no
+    fade); the car or person (``mover_snr_db``) enters at ``mover_start_s``
+    (negative: at 35 % of the capture) and leaves ``min(length, duration_s)``
+    later.
+    """
+    c = config
+    drone = Mover("drone", flight, np.full(n_receivers, float(c.echo_snr_db)), -np.inf, np.inf)
+    if c.mover == "none":
+        return [drone]
+    start = c.mover_start_s if c.mover_start_s >= 0 else 0.35 * duration_s
+    path = _mover_path(c.mover, duration_s, start)
+    kind = {"car": "car", "person": "walker"}[c.mover]
+    return [drone, Mover(kind, path, np.full(n_receivers, float(c.mover_snr_db)), start, start + path.length_s)]
+
+
+def scene_movers(movers, config: IqSimConfig, duration_s: float) -> list[Mover]:
+    """A scene's movers (:func:`dtrack.sim.movers.make_scene`) at IQ level.
+
+    The scene's SNRs are what a front end would measure; here only their
+    differences to the drone's (``movers[0]``) at each receiver are kept,
+    on top of the drone's per-sample ``echo_snr_db``:
+    ``snr_m,i = echo_snr_db + scene_snr_m,i - scene_snr_0,i``.  A mover in
+    view from the scene's start (or to its end) was in view before the
+    recording began (or after it ends): no fade there.
+    """
+    drone_db = np.asarray(movers[0].snr_db, dtype=float)
+    out = []
+    for m in movers:
+        start = -np.inf if m.t_start_s <= 0 else float(m.t_start_s)
+        end = np.inf if m.t_end_s >= duration_s else float(m.t_end_s)
+        snr = float(config.echo_snr_db) + np.asarray(m.snr_db, dtype=float) - drone_db
+        out.append(replace(m, snr_db=snr, t_start_s=start, t_end_s=end))
+    return out
+
+
+@dataclass(frozen=True)
+class IqScene:
+    """A scene of :func:`dtrack.sim.movers.make_scene` to simulate at IQ level (site, movers, seed).
+
+    ``write_iq_capture(out, IqScene("walker-car", 3), config)``; its length
+    is ``config.duration_s`` (0: 25 s, the scenes' default).
+    """
+
+    scene: str
+    seed: int
+    layout: str = "paper"
+
+    def build(self, config: IqSimConfig):
+        """``(site, movers at IQ level, rng for everything drawn after, duration_s)``."""
+        duration = float(config.duration_s) if config.duration_s > 0 else 25.0
+        site, movers, rng = make_scene(self.scene, self.seed, layout=self.layout, duration_s=duration)
+        return site, scene_movers(movers, config, duration), rng, duration
+
+
+def _mover_info(m: Mover) -> dict:
+    def finite(x):
+        return float(x) if np.isfinite(x) else None
+    return {"kind": m.kind, "snr_db": [float(v) for v in m.snr_db], "t_start_s": finite(m.t_start_s),
+            "t_end_s": finite(m.t_end_s)}
+
+
+def echo_tracks(movers, t_grid, tx_m, rx_m, range_law: bool):
+    """Bistatic path length and amplitude of every mover's echo on a time grid.
+
+    Parameters
+    ----------
+    movers : sequence of Mover
+        ``snr_db`` per receiver, per sample, dB.
+    t_grid : ndarray, shape (n,)
+        Capture clock, s.
+    tx_m, rx_m : ndarray, shape (n_rx, 3)
+        Illuminator and receiver of each receiver, m.
+    range_law : bool
+        Scale the amplitude by ``1 / (R_tx R_rx)``, normalised to unit rms
+        over the time in view (fade above one half).
+
+    Returns
+    -------
+    list of (range_m, amplitude) arrays, each of shape (n_rx, n)
+        ``R_m`` in m and ``a_m`` in sqrt(noise power) (module doc).
+    """
+    out = []
+    for m in movers:
+        pos = m.path.position_at(np.clip(t_grid, 0, m.path.duration_s))
+        r = bistatic_range_m(pos[None], tx_m[:, None], rx_m[:, None])                    # (n_rx, n_grid)
+        gate = _raised_ramp(t_grid, m.t_start_s, m.t_end_s)
+        if range_law:
+            law = 1.0 / (np.linalg.norm(pos[None] - tx_m[:, None], axis=-1)
+                         * np.linalg.norm(pos[None] - rx_m[:, None], axis=-1))
+            active = gate > 0.5
+            norm = np.sqrt(np.mean(law[:, active] ** 2, axis=1, keepdims=True)) if active.any() else 1.0
+            law = law / norm
+        else:
+            law = np.ones_like(r)
+        out.append((r, _db(np.asarray(m.snr_db, dtype=float))[:, None] * law * gate))
+    return out
 
 
 def _raised_ramp(t, start, end, ramp_s=0.5):
@@ -361,12 +501,24 @@ def _db(x):
     return 10.0 ** (x / 20.0)
 
 
-def write_iq_capture(out_dir, scenario: Scenario, config: IqSimConfig = IqSimConfig(), progress=False):
-    """Simulate a scenario at IQ level and write its capture folder.
+def write_iq_capture(out_dir, scenario: Scenario | IqScene, config: IqSimConfig = IqSimConfig(), progress=False):
+    """Simulate a scenario or a scene at IQ level and write its capture folder.
 
     Writes ``site.json``, one ``<receiver>.sigmf-meta/-data`` pair per
-    receiver, ``truth.csv`` and ``sim.json`` (the drawn parameters, for
+    receiver, ``truth.csv`` (the drone), ``truths.csv`` (every mover while
+    in view) and ``sim.json`` (the drawn parameters and the movers, for
     evaluation).
+
+    Parameters
+    ----------
+    out_dir : path-like
+    scenario : Scenario or IqScene
+        A :class:`Scenario` (one flight) with the movers of
+        :func:`config_movers` (``config.mover``), or an :class:`IqScene`
+        (the movers of a scene, :func:`scene_movers`; ``config.mover`` is
+        then not used and recorded as none).
+    config : IqSimConfig
+    progress : bool
 
     Returns
     -------
@@ -376,9 +528,14 @@ def write_iq_capture(out_dir, scenario: Scenario, config: IqSimConfig = IqSimCon
     c = config
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    site, flight, rng = scenario.build()
     fs = float(c.sample_rate_hz)
-    duration = float(c.duration_s) if c.duration_s > 0 else flight.duration_s
+    if isinstance(scenario, IqScene):
+        c = replace(c, mover="none")             # the scene's movers, not the config's
+        site, movers, rng, duration = scenario.build(c)
+    else:
+        site, flight, rng = scenario.build()
+        duration = float(c.duration_s) if c.duration_s > 0 else flight.duration_s
+        movers = config_movers(flight, c, duration, len(site.receivers))
     n_total = int(round(duration * fs))
     arrays = site.receiver_arrays()
     tx_m, rx_m, lam = arrays.illuminator_m, arrays.receiver_m, arrays.wavelength_m
@@ -405,9 +562,6 @@ def write_iq_capture(out_dir, scenario: Scenario, config: IqSimConfig = IqSimCon
     fluct = [(_gaussian_process(rng, n_fl, fluct_rate, c.fluct_bandwidth_hz), int(rng.integers(1, 4)))
              for _ in range(n_rx)]
     leak_phase = np.exp(2j * np.pi * rng.random(n_rx))
-    mover_start = c.mover_start_s if c.mover_start_s >= 0 else 0.35 * duration
-    if c.mover != "none":
-        mover_pos, mover_len = mover_trajectory(c.mover, duration)
     noise_seed = int(rng.integers(0, 2**62))
 
     sources = {ill: LteLikeSource(fs, c.occupied_bandwidth_hz, source_seeds[ill], c.data_load)
@@ -416,25 +570,7 @@ def write_iq_capture(out_dir, scenario: Scenario, config: IqSimConfig = IqSimCon
     # Path lengths on a 0.1 ms grid (linear interpolation error < 1e-8 m).
     grid_dt = 1e-4
     t_grid = np.arange(0.0, duration + 2 * grid_dt, grid_dt)
-    r_echo = bistatic_range_m(flight.position_at(np.clip(t_grid, 0, flight.duration_s))[None],
-                              tx_m[:, None], rx_m[:, None])                          # (n_rx, n_grid)
-    if c.echo_range_law:
-        pos = flight.position_at(np.clip(t_grid, 0, flight.duration_s))
-        law = 1.0 / (np.linalg.norm(pos[None] - tx_m[:, None], axis=-1)
-                     * np.linalg.norm(pos[None] - rx_m[:, None], axis=-1))
-        law = law / np.sqrt(np.mean(law ** 2, axis=1, keepdims=True))
-    else:
-        law = np.ones_like(r_echo)
-    a_echo = _db(c.echo_snr_db) * law
-    if c.mover != "none":
-        mpos = mover_pos(t_grid - mover_start)
-        r_mover = bistatic_range_m(mpos[None], tx_m[:, None], rx_m[:, None])
-        gate = _raised_ramp(t_grid, mover_start, mover_start + mover_len)
-        mlaw = 1.0 / (np.linalg.norm(mpos[None] - tx_m[:, None], axis=-1)
-                      * np.linalg.norm(mpos[None] - rx_m[:, None], axis=-1))
-        active = gate > 0.5
-        norm = np.sqrt(np.mean(mlaw[:, active] ** 2, axis=1, keepdims=True)) if active.any() else 1.0
-        a_mover = _db(c.mover_snr_db) * mlaw / norm * gate
+    echoes = echo_tracks(movers, t_grid, tx_m, rx_m, c.echo_range_law)     # [(R_m, a_m)], (n_rx, n_grid)
     tau_direct = np.linalg.norm(tx_m - rx_m, axis=1) / C_MPS
 
     base_time = datetime(2026, 3, 14, 10, 0, 0, tzinfo=timezone.utc)
@@ -478,17 +614,14 @@ def write_iq_capture(out_dir, scenario: Scenario, config: IqSimConfig = IqSimCon
                 proc, d = fluct[i]
                 g = np.interp(t * fluct_rate, np.arange(n_fl), proc)      # complex, linear in re and im
                 surv += (a_fl * g).astype(np.complex64) * xd[kmax - d: kmax - d + n]
-            # Drone echo: exact carrier phase per sample, envelope delay per chunk.
-            r_t = np.interp(t, t_grid, r_echo[i])
-            amp = np.interp(t, t_grid, a_echo[i])
-            echo = src.synthesize(g0, n, float(r_t.mean() / C_MPS))
-            surv += _phasor(amp, -2 * np.pi / lam[i] * r_t) * echo
-            if c.mover != "none":
-                amp_m = np.interp(t, t_grid, a_mover[i])
-                if amp_m.max() > 0:
-                    r_m = np.interp(t, t_grid, r_mover[i])
-                    mv = src.synthesize(g0, n, float(r_m.mean() / C_MPS))
-                    surv += _phasor(amp_m, -2 * np.pi / lam[i] * r_m) * mv
+            # Echoes: exact carrier phase per sample, envelope delay per chunk.
+            for r_grid, a_grid in echoes:
+                amp = np.interp(t, t_grid, a_grid[i])
+                if amp.max() <= 0:
+                    continue                          # not in view in this chunk
+                r_t = np.interp(t, t_grid, r_grid[i])
+                echo = src.synthesize(g0, n, float(r_t.mean() / C_MPS))
+                surv += _phasor(amp, -2 * np.pi / lam[i] * r_t) * echo
             osc = _phasor(1.0, 2 * np.pi * osc_hz[i] * t + osc_phase[i])
             noise = noise_rng.standard_normal((4, n), dtype=np.float32) * np.float32(np.sqrt(0.5))
             ref = (np.float32(a_ref) * osc) * direct
@@ -503,18 +636,23 @@ def write_iq_capture(out_dir, scenario: Scenario, config: IqSimConfig = IqSimCon
         w.close()
         clipped[site.receivers[i].id] = w.clipped
     write_site(out / "site.json", site)
-    from dtrack.io.tables import write_truth
-    write_truth(out / "truth.csv", truth_of(flight, c.truth_step_s, planar=False))
+    from dtrack.io.tables import write_truth, write_truths
+    write_truth(out / "truth.csv", truth_of(movers[0].path, c.truth_step_s, planar=False))
+    write_truths(out / "truths.csv", truths_of(movers, c.truth_step_s, duration_s=duration))
+    scene = isinstance(scenario, IqScene)
+    legacy_mover = None if scene or c.mover == "none" else movers[1]
     info = {
         "case": str(out),
-        "scenario": asdict(scenario),
+        "scenario": None if scene else asdict(scenario),
+        "scene": asdict(scenario) if scene else None,
+        "movers": [_mover_info(m) for m in movers],
         "config": asdict(c),
         "duration_s": duration,
         "sample_rate_hz": fs,
         "receivers": site.receiver_ids,
         "start_offsets_s": (offsets / fs).tolist(),
         "oscillator_offsets_hz": osc_hz.tolist(),
-        "mover_start_s": mover_start if c.mover != "none" else None,
+        "mover_start_s": legacy_mover.t_start_s if legacy_mover is not None else None,
         "clipped_samples": clipped,
     }
     write_text_atomic(out / "sim.json", json.dumps(info, indent=2) + "\n")
@@ -522,9 +660,10 @@ def write_iq_capture(out_dir, scenario: Scenario, config: IqSimConfig = IqSimCon
 
 
 def read_sim_info(capture_dir):
-    """The ``sim.json`` of a simulated capture, with its Scenario and config rebuilt."""
+    """The ``sim.json`` of a simulated capture, with its Scenario (or IqScene) and config rebuilt."""
     info = json.loads((Path(capture_dir) / "sim.json").read_text(encoding="utf-8"))
-    return info, Scenario(**info["scenario"]), IqSimConfig(**info["config"])
+    where = IqScene(**info["scene"]) if info.get("scene") else Scenario(**info["scenario"])
+    return info, where, IqSimConfig(**info["config"])
 
 
 def mover_dopplers_hz(site, info, config: IqSimConfig, t_s, window_s):

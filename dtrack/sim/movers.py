@@ -283,11 +283,16 @@ def make_scene(scene: str, seed: int, *, layout: str = "paper", duration_s: floa
     return site, movers, rng
 
 
-def truths_of(movers, step_s: float = 0.05):
-    """Per-mover truth while in view: a list of :class:`~dtrack.types.Truth` (x, y, z)."""
+def truths_of(movers, step_s: float = 0.05, duration_s: float | None = None):
+    """Per-mover truth while in view: a list of :class:`~dtrack.types.Truth` (x, y, z).
+
+    Rows every ``step_s`` from 0 to ``duration_s`` (default: each path's own
+    duration), where the mover is in view.
+    """
     out = []
     for m in movers:
-        t = np.arange(0.0, m.path.duration_s + 1e-9, step_s)
+        end = m.path.duration_s if duration_s is None else duration_s
+        t = np.arange(0.0, end + 1e-9, step_s)
         t = t[m.in_view(t)]
         out.append(Truth(t, m.path.position_at(t)))
     return out
