@@ -1,6 +1,8 @@
 """Bench of the multi-target tracker (issue 10): scenes with several movers, many seeds.
 
     python bench/bench_multi.py --seeds 50 --workers 2 --out /tmp/bench_multi
+    python bench/bench_multi.py --level iq --scenes drone,walker-car --seeds 5 --duration-s 12 \
+        --workers 1 --out /tmp/bench_multi_iq
 
 Scenes (:func:`dtrack.sim.movers.make_scene`), every one with 0.3 false
 alarms per receiver and instant and 8 % missed drone detections:
@@ -21,6 +23,20 @@ stdout and ``OUT/summary.json``.  Targets (issue 10): drone p90 within 1.2x
 of the drone-only scene of the same seed; 0 runs where the drone's track
 follows another mover for more than 1 s; every mover in view >= 5 s tracked
 with p90 within 2x its bound; <= 1 id switch and <= 1 false track per minute.
+
+``--level iq`` runs the same scenes end to end: an IQ capture of the scene
+(:class:`dtrack.sim.iq.IqScene`, ``--sample-rate-hz``, the per-sample SNRs
+scaled by ``10 log10(2.5 MHz / fs)`` so that the integrated SNR is that of
+the default 2.5 MS/s), the front end and the multi-target tracker as
+``dtrack track --targets multi`` runs them (:func:`dtrack.pipeline.track_case`),
+scored by the same :func:`~dtrack.evaluate.multi.score_tracks` on the
+capture's truths.csv.  There the source of a detection is not known: for the
+bound it is the mover whose true window-mean Doppler is within half the
+resolution, ``1 / (2 T)``, of it (none: a false alarm), and the bound's noise
+is the back end's ``capture_noise_hz`` (white: the windows' overlap is not in
+it, so it is optimistic).  The single-target comparison tracks the front
+end's own dopplers.csv of the same capture.  The issue's IQ target: drone
+p90 <= 0.25 m end to end on walker-car captures.
 """
 
 from __future__ import annotations
@@ -29,6 +45,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -49,10 +66,90 @@ from dtrack.types import Truth  # noqa: E402
 
 
 def run_one(args):
-    scene, seed, duration_s, layout, single = args
+    scene, seed, duration_s, layout, single, iq = args
     from threadpoolctl import threadpool_limits
     with threadpool_limits(limits=1):
+        if iq is not None:
+            return _run_iq(scene, seed, duration_s, layout, single, **iq)
         return _run(scene, seed, duration_s, layout, single)
+
+
+def iq_sources(site, detections, movers, window_s: float) -> np.ndarray:
+    """The mover of each detection of an IQ capture (-1: none): the one whose true
+    window-mean Doppler at that receiver and instant is nearest, if within 1 / (2 T)."""
+    from dtrack.sim.doppler import mean_dopplers_hz
+    src = np.full(len(detections), -1)
+    best = np.full(len(detections), 0.5 / window_s)
+    rx = np.array([site.receiver_ids.index(r) for r in detections.receiver], dtype=int)
+    for j, m in enumerate(movers):
+        truth = mean_dopplers_hz(site, m.path, detections.t_s, window_s)[rx, np.arange(len(detections))]
+        inside = m.in_view(detections.t_s - window_s / 2) & m.in_view(detections.t_s + window_s / 2)
+        err = np.abs(detections.doppler_hz - truth)
+        take = inside & (err < best)
+        src[take], best[take] = j, err[take]
+    return src
+
+
+def _run_iq(scene, seed, duration_s, layout, single, sample_rate_hz, work_dir, keep):
+    import shutil
+
+    from dtrack.backend.noise import resolve_noise
+    from dtrack.frontend import FrontendConfig
+    from dtrack.io.site import read_site
+    from dtrack.io.tables import read_detections, read_dopplers, read_truths
+    from dtrack.pipeline import track_case
+    from dtrack.sim.iq import IqScene, IqSimConfig, write_iq_capture
+
+    gain_db = 10 * np.log10(2.5e6 / sample_rate_hz)
+    cfg = IqSimConfig(sample_rate_hz=sample_rate_hz, duration_s=duration_s, echo_snr_db=-30.0 + gain_db)
+    root = Path(work_dir) / f"{scene}-{seed}"
+    capture, out = root / "capture", root / "out"
+    shutil.rmtree(root, ignore_errors=True)
+    row = {"scene": scene, "seed": seed, "level": "iq", "sample_rate_hz": sample_rate_hz}
+    t0 = time.perf_counter()
+    info = write_iq_capture(capture, IqScene(scene, seed, layout), cfg)
+    row["movers"] = [m["kind"] for m in info["movers"]]
+    row["simulate_s"] = time.perf_counter() - t0
+    config = BackendConfig(mode="batch")
+    fe = FrontendConfig(workers=1)
+    t0 = time.perf_counter()
+    try:
+        summary = track_case(capture, out, config, frontend_config=fe, targets="multi", plots=False)
+    except DtrackError as exc:
+        row.update({"error": str(exc), "elapsed_s": time.perf_counter() - t0})
+        if not keep:
+            shutil.rmtree(capture, ignore_errors=True)
+        return row
+    row["elapsed_s"] = time.perf_counter() - t0
+    row["frontend_s"] = summary["frontend"]["elapsed_s"]
+    site = read_site(capture / "site.json")
+    truths = read_truths(capture / "truths.csv")
+    row["score"] = summary["truth"]
+    row["primary_reason"] = summary["primary_reason"]
+    row["primary_decided"] = summary["multi"].get("primary_decided")
+    row["n_tracks"] = summary["movers"]
+    det = read_detections(out / "detections.csv", site.receiver_ids)
+    _, movers, _, _ = IqScene(scene, seed, layout).build(cfg)
+    src = iq_sources(site, det, movers, fe.window_s)
+    row["detections"] = int(len(det))
+    row["unexplained_detections"] = int((src < 0).sum())
+    noise = config.capture_noise_hz
+    row["bounds_p90_m"] = {j: mover_bound_p90_m(site, det, src, truths[j], j, noise_hz=noise, window_s=fe.window_s)
+                           for j in truths}
+    if single and scene != "drone":
+        try:
+            # as `dtrack track --targets single` tracks a capture's Dopplers
+            c1 = replace(resolve_noise(config, capture=True), window_s=fe.window_s)
+            r1 = track_measurements(site, read_dopplers(out / "dopplers.csv", site.receiver_ids), c1)
+            tr0 = truths[0]
+            _, e = position_errors_m(r1.track, Truth(tr0.t_s, tr0.position_m[:, :2]))
+            trusted, _ = r1.trust(c1)
+            row["single"] = {"p90_m": error_quantile_m(e, 0.9), "trustworthy": bool(trusted)}
+        except DtrackError as exc:
+            row["single"] = {"error": str(exc)}
+    if not keep:
+        shutil.rmtree(capture, ignore_errors=True)
+    return row
 
 
 def _run(scene, seed, duration_s, layout, single):
@@ -149,6 +246,11 @@ def main(argv=None):
     p.add_argument("--layout", default="paper")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--no-single", action="store_true", help="skip the single-target comparison")
+    p.add_argument("--level", choices=("detections", "iq"), default="detections",
+                   help="detections: Doppler-level detections (default); iq: IQ captures through the front end")
+    p.add_argument("--sample-rate-hz", type=float, default=250e3,
+                   help="--level iq: sample rate of the captures (SNRs scaled to keep the integrated SNR)")
+    p.add_argument("--keep-captures", action="store_true", help="--level iq: keep OUT/iq/<scene>-<seed>/capture")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--summarise", action="store_true", help="only summarise OUT/runs.json (a partial run too)")
     a = p.parse_args(argv)
@@ -157,7 +259,9 @@ def main(argv=None):
         (a.out / "summary.json").write_text(json.dumps(summary, indent=1))
         print(json.dumps(summary, indent=1))
         return
-    jobs = [(sc, s, a.duration_s, a.layout, not a.no_single) for s in range(a.first_seed, a.first_seed + a.seeds)
+    iq = ({"sample_rate_hz": a.sample_rate_hz, "work_dir": str(a.out / "iq"), "keep": a.keep_captures}
+          if a.level == "iq" else None)
+    jobs = [(sc, s, a.duration_s, a.layout, not a.no_single, iq) for s in range(a.first_seed, a.first_seed + a.seeds)
             for sc in a.scenes.split(",")]
     a.out.mkdir(parents=True, exist_ok=True)
     rows = []
