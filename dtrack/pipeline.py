@@ -94,7 +94,7 @@ def run_frontend_outputs(case_dir, out_dir, frontend_config, *, plots=True, prog
 
 
 def _frontend_outputs(case_dir, outputs: OutputSet, frontend_config, *, plots, progress, detections=None):
-    """The batch front end's files; ``detections``, a list, receives its Detections."""
+    """The batch front end's files; ``detections``, a list, receives its Detections and its result."""
     t0 = time.perf_counter()
     result = process_capture(case_dir, frontend_config, progress=progress)
     elapsed = time.perf_counter() - t0
@@ -103,7 +103,7 @@ def _frontend_outputs(case_dir, outputs: OutputSet, frontend_config, *, plots, p
     write_detections(outputs.path("detections.csv"), every_echo)
     written = [str(outputs.final("dopplers.csv")), str(outputs.final("detections.csv"))]
     if detections is not None:
-        detections.append(every_echo)
+        detections += [every_echo, result]
     if plots:
         from dtrack.plots.spectrogram import write_spectrograms  # matplotlib only when drawing
         written += write_spectrograms(outputs, case_dir, result, frontend_config.window_s)
@@ -227,9 +227,13 @@ def track_case(case_dir, out_dir, config: BackendConfig = BackendConfig(), *,
             config = dataclasses.replace(config, window_s=fe.window_s)
             if multi and not dopplers_only:
                 found = []
-                measurements, frontend_info = _frontend_outputs(case, outputs, fe, plots=plots, progress=progress,
+                # the spectrograms after tracking: their echoes coloured by the mover each was assigned to
+                measurements, frontend_info = _frontend_outputs(case, outputs, fe, plots=False, progress=progress,
                                                                 detections=found)
-                summary = _track_multi(case, case, outputs, site, found[0], config, truth, t0_utc, plots)
+                summary = _track_multi(case, case, outputs, site, found[0], config, truth, t0_utc, plots,
+                                       frontend=found[1])
+                if plots:
+                    frontend_info["written"] += summary.pop("spectrograms")
                 summary["frontend"] = frontend_info
                 summary["frontend_config"] = dataclasses.asdict(fe)
                 write_summary(outputs.path("summary.json"), summary)
@@ -282,8 +286,10 @@ def track_case(case_dir, out_dir, config: BackendConfig = BackendConfig(), *,
 
 
 def _track_multi(case: Path, where: Path, outputs: OutputSet, site, detections, config, truth, t0_utc,
-                 plots: bool) -> dict:
-    """Every mover of ``detections``: OUT/tracks.csv, OUT/track.csv (the drone) and the summary."""
+                 plots: bool, frontend=None) -> dict:
+    """Every mover of ``detections``: OUT/tracks.csv, OUT/track.csv (the drone) and the summary;
+    with ``frontend`` (the front end's result of a capture) and ``plots`` also its spectrograms,
+    the echoes coloured by mover (their files in ``summary["spectrograms"]``)."""
     from dtrack.backend.multi import MultiConfig, track_detections
     from dtrack.evaluate.multi import score_tracks
     from dtrack.types import Tracks
@@ -328,6 +334,10 @@ def _track_multi(case: Path, where: Path, outputs: OutputSet, site, detections, 
         plot_track_map(outputs.path("track.png"), site, ordered, truth,
                        title=f"{case.name}, {len(tracks)} movers, drone = target {tracks.primary}")
         summary["track_png"] = str(outputs.final("track.png"))
+        if frontend is not None:
+            from dtrack.plots.spectrogram import write_spectrograms
+            summary["spectrograms"] = write_spectrograms(outputs, case, frontend, config.window_s,
+                                                         assignment=(detections, result.owner, tracks))
     return summary
 
 

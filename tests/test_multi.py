@@ -200,3 +200,59 @@ def test_joint_assignment_follows_the_trajectories_not_the_strongest_echo():
     owner = assign_detections(det2, np.array([[-7.0, -7.0]]), np.ones((1, 2)), detection_probability=0.9,
                               clutter_density_per_hz=1e-3)
     assert sorted(owner.tolist()) == [-1, 0]
+
+
+# ------------------------------------------------------------------- figures
+
+def _axes_box(rgb, colour):
+    """Pixel bounding box (row0, row1, col0, col1) of the pixels of one colour (the map's image)."""
+    near = np.all(np.abs(rgb - np.asarray(colour)) < 3, axis=-1)
+    rows, cols = np.nonzero(near)
+    return rows.min(), rows.max(), cols.min(), cols.max()
+
+
+def test_spectrogram_colours_echoes_by_assigned_mover(tmp_path):
+    """The PNG's pixel at a detection has the colour of the track it was assigned to (the
+    track map's: the drone first), grey where no mover explains it, the map's elsewhere."""
+    import matplotlib.image
+    from matplotlib import colormaps, colors
+
+    from dtrack.frontend.stream import Spectrogram
+    from dtrack.plots.echoes import UNASSIGNED_COLOUR, track_colours
+    from dtrack.plots.spectrogram import plot_spectrogram
+    from dtrack.plots.trackmap import COLOURS
+
+    spec = Spectrogram(np.arange(0.0, 10.0, 0.05), np.linspace(-100.0, 100.0, 401), np.zeros((200, 401)))
+    t = np.arange(1.0, 4.0, 0.05)
+    rows = {7: 60.0, 3: -60.0, -1: 20.0}          # target -> Doppler of its detections, Hz
+    det_t = np.concatenate([t] * 3)
+    det_f = np.concatenate([np.full(len(t), f) for f in rows.values()])
+    target = np.concatenate([np.full(len(t), k) for k in rows])
+    colours = track_colours([3, 7], primary=7)
+    assert colours == {7: COLOURS[0], 3: COLOURS[1]}
+    path = tmp_path / "s.png"
+    plot_spectrogram(path, spec, None, None, "rx1", None, assigned=(det_t, det_f, target, colours, 7))
+    rgb = matplotlib.image.imread(path)[..., :3] * 255.0
+    background = np.array(colormaps["viridis"](0.0)[:3]) * 255.0
+    r0, r1, c0, c1 = _axes_box(rgb, background)
+    # image extent: cell edges (the map is drawn with nearest cells)
+    x0, x1 = spec.t_s[0] - 0.025, spec.t_s[-1] + 0.025
+    y0, y1 = spec.doppler_hz[0] - 0.25, spec.doppler_hz[-1] + 0.25
+
+    def pixel(t_s, f_hz):
+        col = c0 + (t_s - x0) / (x1 - x0) * (c1 - c0 + 1)
+        row = r1 - (f_hz - y0) / (y1 - y0) * (r1 - r0 + 1)
+        return int(row), int(col)
+
+    def nearest_colour(t_s, f_hz, colour):
+        r, c = pixel(t_s, f_hz)
+        patch = rgb[r - 1:r + 2, c - 1:c + 2].reshape(-1, 3)
+        return np.min(np.linalg.norm(patch - np.asarray(colors.to_rgb(colour)) * 255.0, axis=1))
+
+    for t_s in (1.5, 2.5, 3.5):
+        assert nearest_colour(t_s, 60.0, colours[7]) < 20, t_s
+        assert nearest_colour(t_s, -60.0, colours[3]) < 20, t_s
+        assert nearest_colour(t_s, 20.0, UNASSIGNED_COLOUR) < 20, t_s
+        assert nearest_colour(t_s, 60.0, colours[3]) > 100            # not the other mover's
+        assert nearest_colour(t_s, -20.0, colours[7]) > 100          # nothing drawn there
+        assert np.linalg.norm(rgb[pixel(t_s, -20.0)] - background) < 3

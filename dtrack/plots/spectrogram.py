@@ -7,7 +7,8 @@ import numpy as np
 from dtrack.io.atomic import save_figure
 
 
-def plot_spectrogram(path_png, spectrogram, detections, smoothed, receiver_id, truth_doppler=None):
+def plot_spectrogram(path_png, spectrogram, detections, smoothed, receiver_id, truth_doppler=None,
+                     assigned=None):
     """Draw one receiver's time-Doppler map with its Dopplers on top.
 
     Parameters
@@ -23,6 +24,9 @@ def plot_spectrogram(path_png, spectrogram, detections, smoothed, receiver_id, t
     receiver_id : str
     truth_doppler : (t_s, doppler_hz) arrays, optional
         True window-mean Doppler, drawn dashed.
+    assigned : (t_s, doppler_hz, target, colours, primary), optional
+        Every echo with the target it was assigned to: drawn instead of
+        ``detections``, coloured by mover (:func:`dtrack.plots.echoes.draw_assigned_echoes`).
     """
     # A bare Figure on the Agg canvas: no pyplot (its import and figure
     # manager cost about as much as drawing the figure).
@@ -47,7 +51,10 @@ def plot_spectrogram(path_png, spectrogram, detections, smoothed, receiver_id, t
         fig.colorbar(im, ax=ax, label="CAF power over noise floor (dB)", fraction=0.05, pad=0.01)
     if truth_doppler is not None:
         ax.plot(truth_doppler[0], truth_doppler[1], "--", color="white", lw=1.0, label="truth (window mean)")
-    if detections is not None and len(detections[0]):
+    if assigned is not None:
+        from dtrack.plots.echoes import draw_assigned_echoes
+        draw_assigned_echoes(ax, *assigned[:4], primary=assigned[4])
+    elif detections is not None and len(detections[0]):
         ax.plot(detections[0], detections[1], ".", color="red", ms=2.5, label="detections")
     if smoothed is not None and len(smoothed[0]):
         ax.plot(smoothed[0], smoothed[1], ".", color="orange", ms=1.5, label="smoothed track")
@@ -60,7 +67,7 @@ def plot_spectrogram(path_png, spectrogram, detections, smoothed, receiver_id, t
     save_figure(fig, path_png, pil_kwargs={"compress_level": 1})
 
 
-def write_spectrograms(out_dir, capture_dir, result, window_s, protected=()):
+def write_spectrograms(out_dir, capture_dir, result, window_s, protected=(), assignment=None):
     """One ``spectrogram_<receiver>.png`` per receiver of a front-end result.
 
     Draws the detections the tracker associated (``result.raw``), the smoothed
@@ -69,6 +76,10 @@ def write_spectrograms(out_dir, capture_dir, result, window_s, protected=()):
     :class:`~dtrack.io.outputs.OutputSet`; the receiver id enters the file
     name through :func:`dtrack.io.strict.safe_name` (``rx/1`` ->
     ``spectrogram_rx_1-<hash>.png``), so no id can name a path outside it.
+    With ``assignment``, ``(detections, target, tracks)``: every echo
+    (``detections.csv``), the target id the multi-target tracker gave each
+    (-1: none) and its :class:`~dtrack.types.Tracks`, the echoes are drawn
+    coloured by mover instead.
 
     Returns
     -------
@@ -103,6 +114,14 @@ def write_spectrograms(out_dir, capture_dir, result, window_s, protected=()):
         else:
             path = final = Path(out_dir) / name
             check_not_input(path, protected)
-        plot_spectrogram(path, spec, result.raw.for_receiver(rid), result.measurements.for_receiver(rid), rid, td)
+        assigned = None
+        if assignment is not None:
+            from dtrack.plots.echoes import track_colours
+            det, target, tracks = assignment
+            mine = det.receiver == rid
+            assigned = (det.t_s[mine], det.doppler_hz[mine], np.asarray(target)[mine],
+                        track_colours(tracks.ids, tracks.primary), tracks.primary)
+        plot_spectrogram(path, spec, result.raw.for_receiver(rid), result.measurements.for_receiver(rid), rid, td,
+                         assigned)
         written.append(str(final))
     return written
