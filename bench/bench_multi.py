@@ -33,8 +33,9 @@ scored by the same :func:`~dtrack.evaluate.multi.score_tracks` on the
 capture's truths.csv.  There the source of a detection is not known: for the
 bound it is the mover whose true window-mean Doppler is within half the
 resolution, ``1 / (2 T)``, of it (none: a false alarm), and the bound's noise
-is the back end's ``capture_noise_hz`` (white: the windows' overlap is not in
-it, so it is optimistic).  The single-target comparison tracks the front
+is the back end's ``noise_hz`` (``--noise-hz``; default ``capture_noise_hz``,
+as ``dtrack track`` takes for a capture), white: the windows' overlap is not
+in it, so it is optimistic.  The single-target comparison tracks the front
 end's own dopplers.csv of the same capture.  The issue's IQ target: drone
 p90 <= 0.25 m end to end on walker-car captures.
 """
@@ -90,7 +91,8 @@ def iq_sources(site, detections, movers, window_s: float) -> np.ndarray:
     return src
 
 
-def _run_iq(scene, seed, duration_s, layout, single, sample_rate_hz, work_dir, keep):
+def _run_iq(scene, seed, duration_s, layout, single, sample_rate_hz, work_dir, keep, noise_hz=None,
+            noise_model=None):
     import shutil
 
     from dtrack.backend.noise import resolve_noise
@@ -110,7 +112,8 @@ def _run_iq(scene, seed, duration_s, layout, single, sample_rate_hz, work_dir, k
     info = write_iq_capture(capture, IqScene(scene, seed, layout), cfg)
     row["movers"] = [m["kind"] for m in info["movers"]]
     row["simulate_s"] = time.perf_counter() - t0
-    config = BackendConfig(mode="batch")
+    # noise None: as `dtrack track` resolves it for a capture (capture_noise_hz, capture_noise_model)
+    config = resolve_noise(BackendConfig(mode="batch", noise_hz=noise_hz, noise_model=noise_model), capture=True)
     fe = FrontendConfig(workers=1)
     t0 = time.perf_counter()
     try:
@@ -133,13 +136,13 @@ def _run_iq(scene, seed, duration_s, layout, single, sample_rate_hz, work_dir, k
     src = iq_sources(site, det, movers, fe.window_s)
     row["detections"] = int(len(det))
     row["unexplained_detections"] = int((src < 0).sum())
-    noise = config.capture_noise_hz
+    noise = config.noise_hz
     row["bounds_p90_m"] = {j: mover_bound_p90_m(site, det, src, truths[j], j, noise_hz=noise, window_s=fe.window_s)
                            for j in truths}
     if single and scene != "drone":
         try:
             # as `dtrack track --targets single` tracks a capture's Dopplers
-            c1 = replace(resolve_noise(config, capture=True), window_s=fe.window_s)
+            c1 = replace(config, window_s=fe.window_s)
             r1 = track_measurements(site, read_dopplers(out / "dopplers.csv", site.receiver_ids), c1)
             tr0 = truths[0]
             _, e = position_errors_m(r1.track, Truth(tr0.t_s, tr0.position_m[:, :2]))
@@ -251,6 +254,10 @@ def main(argv=None):
     p.add_argument("--sample-rate-hz", type=float, default=250e3,
                    help="--level iq: sample rate of the captures (SNRs scaled to keep the integrated SNR)")
     p.add_argument("--keep-captures", action="store_true", help="--level iq: keep OUT/iq/<scene>-<seed>/capture")
+    p.add_argument("--noise-hz", type=float, default=None,
+                   help="--level iq: the back end's noise_hz (default: as dtrack track for a capture, capture_noise_hz)")
+    p.add_argument("--noise-model", default=None,
+                   help="--level iq: the back end's noise_model (default: capture_noise_model)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--summarise", action="store_true", help="only summarise OUT/runs.json (a partial run too)")
     a = p.parse_args(argv)
@@ -259,7 +266,8 @@ def main(argv=None):
         (a.out / "summary.json").write_text(json.dumps(summary, indent=1))
         print(json.dumps(summary, indent=1))
         return
-    iq = ({"sample_rate_hz": a.sample_rate_hz, "work_dir": str(a.out / "iq"), "keep": a.keep_captures}
+    iq = ({"sample_rate_hz": a.sample_rate_hz, "work_dir": str(a.out / "iq"), "keep": a.keep_captures,
+           "noise_hz": a.noise_hz, "noise_model": a.noise_model}
           if a.level == "iq" else None)
     jobs = [(sc, s, a.duration_s, a.layout, not a.no_single, iq) for s in range(a.first_seed, a.first_seed + a.seeds)
             for sc in a.scenes.split(",")]
