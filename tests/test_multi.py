@@ -256,3 +256,83 @@ def test_spectrogram_colours_echoes_by_assigned_mover(tmp_path):
         assert nearest_colour(t_s, 60.0, colours[3]) > 100            # not the other mover's
         assert nearest_colour(t_s, -20.0, colours[7]) > 100          # nothing drawn there
         assert np.linalg.norm(rgb[pixel(t_s, -20.0)] - background) < 3
+
+
+def _image_box(rgb, cmap="viridis"):
+    """Pixel box (row0, row1, col0, col1) of the map's image: the widest block of columns (the
+    colour bar is narrower) whose pixels are mostly in the colour map's colours."""
+    from matplotlib import colormaps
+    palette = colormaps[cmap](np.linspace(0, 1, 256))[:, :3] * 255.0
+    flat = rgb.reshape(-1, 3)
+    d = np.min(((flat[:, None, :] - palette[None]) ** 2).sum(-1), axis=1).reshape(rgb.shape[:2])
+    inside = d < 16
+    cols = np.flatnonzero(inside.mean(axis=0) > 0.4)
+    runs = np.split(cols, np.flatnonzero(np.diff(cols) > 1) + 1)
+    cols = max(runs, key=len)
+    rows = np.flatnonzero(inside[:, cols].mean(axis=1) > 0.4)
+    return rows.min(), rows.max(), cols.min(), cols.max()
+
+
+@pytest.mark.slow
+def test_capture_spectrograms_colour_echoes_by_track(tmp_path):
+    """`dtrack track CAPTURE --targets multi` on an IQ walker-car scene: in each spectrogram the pixel
+    at an echo the primary track (tracks.csv) predicts, alone at its instant, has that track's
+    colour on the map (independent: the predicted Doppler from tracks.csv with dtrack.geometry,
+    the pixel position from the image's own extent)."""
+    import matplotlib.image
+    from matplotlib import colors
+
+    from dtrack.backend.config import BackendConfig
+    from dtrack.frontend import FrontendConfig, process_capture
+    from dtrack.geometry import lift_planar, window_mean_doppler_hz
+    from dtrack.io.site import read_site
+    from dtrack.io.strict import safe_name
+    from dtrack.pipeline import track_case
+    from dtrack.plots.trackmap import COLOURS
+    from dtrack.sim.iq import IqScene, IqSimConfig, write_iq_capture
+
+    fs = 100e3
+    cap, out = tmp_path / "capture", tmp_path / "out"
+    write_iq_capture(cap, IqScene("walker-car", 0), IqSimConfig(sample_rate_hz=fs, duration_s=20.0, datatype="cf32_le",
+                                                           echo_snr_db=-30 + 10 * np.log10(2.5e6 / fs)))
+    fe = FrontendConfig(workers=1)
+    summary = track_case(cap, out, BackendConfig(mode="batch"), frontend_config=fe, targets="multi")
+    site = read_site(cap / "site.json")
+    spectrograms = process_capture(cap, fe).spectrogram       # the maps' axes (deterministic)
+    primary = summary["primary"]
+    track = read_tracks(out / "tracks.csv").tracks[primary]
+    altitude = next(t["altitude_m"] for t in summary["multi"]["targets"] if t["target"] == primary)
+    det = read_detections(out / "detections.csv", site.receiver_ids)
+    arr = site.receiver_arrays()
+    T = fe.window_s
+    checked = 0
+    taken = set()
+    for i, rid in enumerate(site.receiver_ids):
+        t, f, _ = det.for_receiver(rid)
+        inside = (t - T / 2 >= track.t_s[0]) & (t + T / 2 <= track.t_s[-1])
+        a = lift_planar(np.column_stack([np.interp(t - T / 2, track.t_s, track.position_m[:, k]) for k in (0, 1)]),
+                        altitude)
+        b = lift_planar(np.column_stack([np.interp(t + T / 2, track.t_s, track.position_m[:, k]) for k in (0, 1)]),
+                        altitude)
+        pred = window_mean_doppler_hz(a, b, arr.illuminator_m[i], arr.receiver_m[i], arr.wavelength_m[i], T)
+        alone = np.array([np.sum(np.abs(f[t == s] - fk) < 6.0) == 1 for s, fk in zip(t, f)])
+        mine = inside & alone & (np.abs(f - pred) < 0.3)
+        rgb = matplotlib.image.imread(out / f"spectrogram_{safe_name(rid, taken)}.png")[..., :3] * 255.0
+        r0, r1, c0, c1 = _image_box(rgb)
+        # the map's extent: its instants (cell edges) and Doppler span (the axis limits)
+        spec = spectrograms[rid]
+        dt = spec.t_s[1] - spec.t_s[0]
+        t_lo, t_hi = spec.t_s[0] - dt / 2, spec.t_s[-1] + dt / 2
+        f_lo, f_hi = spec.doppler_hz[0], spec.doppler_hz[-1]
+        hits = []
+        for s, fk in zip(t[mine], f[mine]):
+            if not (t_lo + 1 < s < t_hi - 5):          # clear of the legend (upper right) and the edges
+                continue
+            row = int(r1 - (fk - f_lo) / (f_hi - f_lo) * (r1 - r0 + 1))
+            col = int(c0 + (s - t_lo) / (t_hi - t_lo) * (c1 - c0 + 1))
+            patch = rgb[row - 1:row + 2, col - 1:col + 2].reshape(-1, 3)
+            hits.append(np.min(np.linalg.norm(patch - np.asarray(colors.to_rgb(COLOURS[0])) * 255.0, axis=1)) < 40)
+        if len(hits) >= 20:
+            assert np.mean(hits) > 0.8, (rid, np.mean(hits), len(hits))
+            checked += 1
+    assert checked >= 2

@@ -37,8 +37,9 @@ def track_colours(ids, primary=None) -> dict:
 
 
 def draw_assigned_echoes(ax, t_s, doppler_hz, target, colours: dict, *, marker_size: float = 3.0,
-                         primary=None) -> None:
-    """Draw detections coloured by the target each was assigned to.
+                         primary=None, zorder: float = 3.0) -> None:
+    """Draw detections coloured by the target each was assigned to, above the lines
+    (matplotlib's default zorder is 2), so that no line hides which mover an echo went to.
 
     Parameters
     ----------
@@ -53,15 +54,18 @@ def draw_assigned_echoes(ax, t_s, doppler_hz, target, colours: dict, *, marker_s
         Dot size, points.
     primary : int, optional
         The drone's id, named so in the legend.
+    zorder : float
+        Drawing order of the dots.
     """
     t = np.asarray(t_s, dtype=float)
     f = np.asarray(doppler_hz, dtype=float)
     target = np.asarray(target, dtype=int)
     known = np.isin(target, list(colours))
     if (~known).any():
-        ax.plot(t[~known], f[~known], ".", color=UNASSIGNED_COLOUR, ms=marker_size, label="no mover")
+        ax.plot(t[~known], f[~known], ".", color=UNASSIGNED_COLOUR, ms=marker_size, label="no mover",
+                zorder=zorder)
     for k in colours:
         sel = target == k
         if sel.any():
             label = f"target {k}" + (" (drone)" if k == primary else "")
-            ax.plot(t[sel], f[sel], ".", color=colours[k], ms=marker_size, label=label)
+            ax.plot(t[sel], f[sel], ".", color=colours[k], ms=marker_size, label=label, zorder=zorder)
