@@ -130,6 +130,7 @@ def _run_iq(scene, seed, duration_s, layout, single, sample_rate_hz, work_dir, k
     row["score"] = summary["truth"]
     row["primary_reason"] = summary["primary_reason"]
     row["primary_decided"] = summary["multi"].get("primary_decided")
+    row["trustworthy"] = summary["trustworthy"]
     row["n_tracks"] = summary["movers"]
     det = read_detections(out / "detections.csv", site.receiver_ids)
     _, movers, _, _ = IqScene(scene, seed, layout).build(cfg)
@@ -230,6 +231,9 @@ def summarise(rows) -> dict:
             "ratio_within_1_2_fraction": float(np.mean([x <= 1.2 for x in ratio])) if ratio else None,
             "runs_captured_over_1s": captured,
             "runs_drone_p90_over_5m": off,
+            # the worst outcome: a wrong drone track that summary.json stands behind (IQ level: its trustworthy)
+            "runs_trusted_with_drone_p90_over_5m": sum(1 for r in ok if r.get("trustworthy") and (
+                r["score"]["primary"]["p90_m"] is None or r["score"]["primary"]["p90_m"] > 5.0)),
             "movers_required": req, "movers_tracked": tracked, "movers_p90_within_2x_bound": within,
             "id_switches_per_min": sum(r["score"]["id_switches"] for r in ok) / minutes if minutes else None,
             "false_tracks_per_min": sum(len(r["score"]["false_tracks"]) for r in ok) / minutes if minutes else None,
