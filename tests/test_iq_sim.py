@@ -231,3 +231,11 @@ def test_simulate_command_iq_scene(tmp_path, capsys):
     assert set(truths) == {0, 1} and np.all(np.diff(truths[1].t_s) > 0)
     np.testing.assert_allclose(read_truths(out / "truths.csv")[0].position_m[:, :2],
                                np.loadtxt(out / "truth.csv", delimiter=",", skiprows=1)[:, 1:3], atol=1e-5)
+
+
+def test_simulate_command_scene_needs_a_level_with_movers(tmp_path):
+    from dtrack.commands.simulate import main
+    from dtrack.errors import OutputError
+    with pytest.raises(OutputError, match="--scene needs --level iq"):
+        main(["--scene", "walker-car", "--out", str(tmp_path / "x")])
+    assert not (tmp_path / "x").exists()
