@@ -200,3 +200,139 @@ def test_joint_assignment_follows_the_trajectories_not_the_strongest_echo():
     owner = assign_detections(det2, np.array([[-7.0, -7.0]]), np.ones((1, 2)), detection_probability=0.9,
                               clutter_density_per_hz=1e-3)
     assert sorted(owner.tolist()) == [-1, 0]
+
+
+# ------------------------------------------------------------------- figures
+
+def _axes_box(rgb, colour):
+    """Pixel bounding box (row0, row1, col0, col1) of the pixels of one colour (the map's image)."""
+    near = np.all(np.abs(rgb - np.asarray(colour)) < 3, axis=-1)
+    rows, cols = np.nonzero(near)
+    return rows.min(), rows.max(), cols.min(), cols.max()
+
+
+def test_spectrogram_colours_echoes_by_assigned_mover(tmp_path):
+    """The PNG's pixel at a detection has the colour of the track it was assigned to (the
+    track map's: the drone first), grey where no mover explains it, the map's elsewhere."""
+    import matplotlib.image
+    from matplotlib import colormaps, colors
+
+    from dtrack.frontend.stream import Spectrogram
+    from dtrack.plots.echoes import UNASSIGNED_COLOUR, track_colours
+    from dtrack.plots.spectrogram import plot_spectrogram
+    from dtrack.plots.trackmap import COLOURS
+
+    spec = Spectrogram(np.arange(0.0, 10.0, 0.05), np.linspace(-100.0, 100.0, 401), np.zeros((200, 401)))
+    t = np.arange(1.0, 4.0, 0.05)
+    rows = {7: 60.0, 3: -60.0, -1: 20.0}          # target -> Doppler of its detections, Hz
+    det_t = np.concatenate([t] * 3)
+    det_f = np.concatenate([np.full(len(t), f) for f in rows.values()])
+    target = np.concatenate([np.full(len(t), k) for k in rows])
+    colours = track_colours([3, 7], primary=7)
+    assert colours == {7: COLOURS[0], 3: COLOURS[1]}
+    path = tmp_path / "s.png"
+    plot_spectrogram(path, spec, None, None, "rx1", None, assigned=(det_t, det_f, target, colours, 7))
+    rgb = matplotlib.image.imread(path)[..., :3] * 255.0
+    background = np.array(colormaps["viridis"](0.0)[:3]) * 255.0
+    r0, r1, c0, c1 = _axes_box(rgb, background)
+    # image extent: cell edges (the map is drawn with nearest cells)
+    x0, x1 = spec.t_s[0] - 0.025, spec.t_s[-1] + 0.025
+    y0, y1 = spec.doppler_hz[0] - 0.25, spec.doppler_hz[-1] + 0.25
+
+    def pixel(t_s, f_hz):
+        col = c0 + (t_s - x0) / (x1 - x0) * (c1 - c0 + 1)
+        row = r1 - (f_hz - y0) / (y1 - y0) * (r1 - r0 + 1)
+        return int(row), int(col)
+
+    def nearest_colour(t_s, f_hz, colour):
+        r, c = pixel(t_s, f_hz)
+        patch = rgb[r - 1:r + 2, c - 1:c + 2].reshape(-1, 3)
+        return np.min(np.linalg.norm(patch - np.asarray(colors.to_rgb(colour)) * 255.0, axis=1))
+
+    for t_s in (1.5, 2.5, 3.5):
+        assert nearest_colour(t_s, 60.0, colours[7]) < 20, t_s
+        assert nearest_colour(t_s, -60.0, colours[3]) < 20, t_s
+        assert nearest_colour(t_s, 20.0, UNASSIGNED_COLOUR) < 20, t_s
+        assert nearest_colour(t_s, 60.0, colours[3]) > 100            # not the other mover's
+        assert nearest_colour(t_s, -20.0, colours[7]) > 100          # nothing drawn there
+        assert np.linalg.norm(rgb[pixel(t_s, -20.0)] - background) < 3
+
+
+def _image_box(rgb, cmap="viridis"):
+    """Pixel box (row0, row1, col0, col1) of the map's image: the widest block of columns (the
+    colour bar is narrower) whose pixels are mostly in the colour map's colours."""
+    from matplotlib import colormaps
+    palette = colormaps[cmap](np.linspace(0, 1, 256))[:, :3] * 255.0
+    flat = rgb.reshape(-1, 3)
+    d = np.min(((flat[:, None, :] - palette[None]) ** 2).sum(-1), axis=1).reshape(rgb.shape[:2])
+    inside = d < 16
+    cols = np.flatnonzero(inside.mean(axis=0) > 0.4)
+    runs = np.split(cols, np.flatnonzero(np.diff(cols) > 1) + 1)
+    cols = max(runs, key=len)
+    rows = np.flatnonzero(inside[:, cols].mean(axis=1) > 0.4)
+    return rows.min(), rows.max(), cols.min(), cols.max()
+
+
+@pytest.mark.slow
+def test_capture_spectrograms_colour_echoes_by_track(tmp_path):
+    """`dtrack track CAPTURE --targets multi` on an IQ walker-car scene: in each spectrogram the pixel
+    at an echo the primary track (tracks.csv) predicts, alone at its instant, has that track's
+    colour on the map (independent: the predicted Doppler from tracks.csv with dtrack.geometry,
+    the pixel position from the image's own extent)."""
+    import matplotlib.image
+    from matplotlib import colors
+
+    from dtrack.backend.config import BackendConfig
+    from dtrack.frontend import FrontendConfig, process_capture
+    from dtrack.geometry import lift_planar, window_mean_doppler_hz
+    from dtrack.io.site import read_site
+    from dtrack.io.strict import safe_name
+    from dtrack.pipeline import track_case
+    from dtrack.plots.trackmap import COLOURS
+    from dtrack.sim.iq import IqScene, IqSimConfig, write_iq_capture
+
+    fs = 100e3
+    cap, out = tmp_path / "capture", tmp_path / "out"
+    write_iq_capture(cap, IqScene("walker-car", 0), IqSimConfig(sample_rate_hz=fs, duration_s=20.0, datatype="cf32_le",
+                                                           echo_snr_db=-30 + 10 * np.log10(2.5e6 / fs)))
+    fe = FrontendConfig(workers=1)
+    summary = track_case(cap, out, BackendConfig(mode="batch"), frontend_config=fe, targets="multi")
+    site = read_site(cap / "site.json")
+    spectrograms = process_capture(cap, fe).spectrogram       # the maps' axes (deterministic)
+    primary = summary["primary"]
+    track = read_tracks(out / "tracks.csv").tracks[primary]
+    altitude = next(t["altitude_m"] for t in summary["multi"]["targets"] if t["target"] == primary)
+    det = read_detections(out / "detections.csv", site.receiver_ids)
+    arr = site.receiver_arrays()
+    T = fe.window_s
+    checked = 0
+    taken = set()
+    for i, rid in enumerate(site.receiver_ids):
+        t, f, _ = det.for_receiver(rid)
+        inside = (t - T / 2 >= track.t_s[0]) & (t + T / 2 <= track.t_s[-1])
+        a = lift_planar(np.column_stack([np.interp(t - T / 2, track.t_s, track.position_m[:, k]) for k in (0, 1)]),
+                        altitude)
+        b = lift_planar(np.column_stack([np.interp(t + T / 2, track.t_s, track.position_m[:, k]) for k in (0, 1)]),
+                        altitude)
+        pred = window_mean_doppler_hz(a, b, arr.illuminator_m[i], arr.receiver_m[i], arr.wavelength_m[i], T)
+        alone = np.array([np.sum(np.abs(f[t == s] - fk) < 6.0) == 1 for s, fk in zip(t, f)])
+        mine = inside & alone & (np.abs(f - pred) < 0.3)
+        rgb = matplotlib.image.imread(out / f"spectrogram_{safe_name(rid, taken)}.png")[..., :3] * 255.0
+        r0, r1, c0, c1 = _image_box(rgb)
+        # the map's extent: its instants (cell edges) and Doppler span (the axis limits)
+        spec = spectrograms[rid]
+        dt = spec.t_s[1] - spec.t_s[0]
+        t_lo, t_hi = spec.t_s[0] - dt / 2, spec.t_s[-1] + dt / 2
+        f_lo, f_hi = spec.doppler_hz[0], spec.doppler_hz[-1]
+        hits = []
+        for s, fk in zip(t[mine], f[mine]):
+            if not (t_lo + 1 < s < t_hi - 5):          # clear of the legend (upper right) and the edges
+                continue
+            row = int(r1 - (fk - f_lo) / (f_hi - f_lo) * (r1 - r0 + 1))
+            col = int(c0 + (s - t_lo) / (t_hi - t_lo) * (c1 - c0 + 1))
+            patch = rgb[row - 1:row + 2, col - 1:col + 2].reshape(-1, 3)
+            hits.append(np.min(np.linalg.norm(patch - np.asarray(colors.to_rgb(COLOURS[0])) * 255.0, axis=1)) < 40)
+        if len(hits) >= 20:
+            assert np.mean(hits) > 0.8, (rid, np.mean(hits), len(hits))
+            checked += 1
+    assert checked >= 2

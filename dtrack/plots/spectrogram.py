@@ -20,7 +20,7 @@ class SpectrogramFigure:
     figure once more to measure it); fast PNG compression.
     """
 
-    def __init__(self):
+    def __init__(self, one_off: bool = False):
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
@@ -29,19 +29,28 @@ class SpectrogramFigure:
         self.ax = ax = self.fig.add_subplot()
         self.fig.subplots_adjust(left=0.08, right=0.95, bottom=0.1, top=0.93)
         self.image = None
+        self.one_off = one_off   # drawn once: artists of its own may be added
         self.truth, = ax.plot([], [], "--", color="white", lw=1.0, label="truth (window mean)")
         self.detections, = ax.plot([], [], ".", color="red", ms=2.5, label="detections")
         self.smoothed, = ax.plot([], [], ".", color="orange", ms=1.5, label="smoothed track")
         ax.set_xlabel("time (s)")
         ax.set_ylabel("bistatic Doppler (Hz)")
 
-    def draw(self, path_png, spectrogram, detections, smoothed, receiver_id, truth_doppler=None):
+    def draw(self, path_png, spectrogram, detections, smoothed, receiver_id, truth_doppler=None,
+             assigned=None):
         """Draw one receiver's map with its Dopplers on top into ``path_png``
         (the parameters of :func:`plot_spectrogram`)."""
         s, ax = spectrogram, self.ax
-        if not len(s.t_s) and self.image is not None:   # no map, so no colour bar: a figure of its own
-            SpectrogramFigure().draw(path_png, spectrogram, detections, smoothed, receiver_id, truth_doppler)
+        if (assigned is not None and not self.one_off) or (not len(s.t_s) and self.image is not None):
+            # Artists of their own (echoes by mover), or no map and so no
+            # colour bar: a figure of its own.
+            SpectrogramFigure(one_off=True).draw(path_png, spectrogram, detections, smoothed, receiver_id,
+                                                 truth_doppler, assigned)
             return
+        if assigned is not None:
+            from dtrack.plots.echoes import draw_assigned_echoes
+            draw_assigned_echoes(ax, *assigned[:4], primary=assigned[4])
+            detections = None
         if len(s.t_s):
             dt = s.t_s[1] - s.t_s[0] if len(s.t_s) > 1 else 0.05
             df = s.doppler_hz[1] - s.doppler_hz[0]
@@ -70,11 +79,15 @@ class SpectrogramFigure:
             ax.set_ylim(s.doppler_hz[0], s.doppler_hz[-1])
         if ax.get_legend() is not None:
             ax.get_legend().remove()
+        if assigned is not None:
+            shown = shown[:1] + [line for line in ax.lines if line.get_label().startswith(("target", "no mover"))] \
+                + shown[1:]
         ax.legend(handles=shown, loc="upper right", fontsize=8, framealpha=0.6)
         save_figure(self.fig, path_png, pil_kwargs={"compress_level": 1})
 
 
-def plot_spectrogram(path_png, spectrogram, detections, smoothed, receiver_id, truth_doppler=None):
+def plot_spectrogram(path_png, spectrogram, detections, smoothed, receiver_id, truth_doppler=None,
+                     assigned=None):
     """Draw one receiver's time-Doppler map with its Dopplers on top.
 
     Parameters
@@ -90,11 +103,15 @@ def plot_spectrogram(path_png, spectrogram, detections, smoothed, receiver_id, t
     receiver_id : str
     truth_doppler : (t_s, doppler_hz) arrays, optional
         True window-mean Doppler, drawn dashed.
+    assigned : (t_s, doppler_hz, target, colours, primary), optional
+        Every echo with the target it was assigned to: drawn instead of
+        ``detections``, coloured by mover (:func:`dtrack.plots.echoes.draw_assigned_echoes`).
     """
-    SpectrogramFigure().draw(path_png, spectrogram, detections, smoothed, receiver_id, truth_doppler)
+    SpectrogramFigure(one_off=True).draw(path_png, spectrogram, detections, smoothed, receiver_id, truth_doppler,
+                                         assigned)
 
 
-def write_spectrograms(out_dir, capture_dir, result, window_s, protected=()):
+def write_spectrograms(out_dir, capture_dir, result, window_s, protected=(), assignment=None):
     """One ``spectrogram_<receiver>.png`` per receiver of a front-end result.
 
     Draws the detections the tracker associated (``result.raw``), the smoothed
@@ -103,6 +120,10 @@ def write_spectrograms(out_dir, capture_dir, result, window_s, protected=()):
     :class:`~dtrack.io.outputs.OutputSet`; the receiver id enters the file
     name through :func:`dtrack.io.strict.safe_name` (``rx/1`` ->
     ``spectrogram_rx_1-<hash>.png``), so no id can name a path outside it.
+    With ``assignment``, ``(detections, target, tracks)``: every echo
+    (``detections.csv``), the target id the multi-target tracker gave each
+    (-1: none) and its :class:`~dtrack.types.Tracks`, the echoes are drawn
+    coloured by mover instead.
 
     Returns
     -------
@@ -139,6 +160,14 @@ def write_spectrograms(out_dir, capture_dir, result, window_s, protected=()):
         else:
             path = final = Path(out_dir) / name
             check_not_input(path, protected)
-        figure.draw(path, spec, result.raw.for_receiver(rid), result.measurements.for_receiver(rid), rid, td)
+        assigned = None
+        if assignment is not None:
+            from dtrack.plots.echoes import track_colours
+            det, target, tracks = assignment
+            mine = det.receiver == rid
+            assigned = (det.t_s[mine], det.doppler_hz[mine], np.asarray(target)[mine],
+                        track_colours(tracks.ids, tracks.primary), tracks.primary)
+        figure.draw(path, spec, result.raw.for_receiver(rid), result.measurements.for_receiver(rid), rid, td,
+                    assigned)
         written.append(str(final))
     return written
