@@ -344,3 +344,33 @@ def test_stream_record_matches_batch_result(small_capture):
     for rid, spec in batch.spectrogram.items():
         np.testing.assert_array_equal(record.spectrogram[rid].t_s, spec.t_s)
         np.testing.assert_allclose(record.spectrogram[rid].power_db, spec.power_db)
+
+
+def test_overlapping_doppler_tracks_give_one_row_per_instant(tmp_path):
+    """A Doppler track confirmed late brings its history, which the track the
+    tracker followed until then also covers (here a walker-and-car scene where
+    the receivers' Doppler tracks change hands): dopplers.csv keeps one row
+    per receiver and instant, in time order, and where the tracker followed a
+    measured echo the row is that echo smoothed (within a few window
+    resolutions, 1/T), not another track's."""
+    from dtrack.io.tables import read_dopplers, write_dopplers
+    from dtrack.sim.iq import IqScene
+
+    config = IqSimConfig(sample_rate_hz=100e3, duration_s=4.0, echo_snr_db=-16.0, datatype="cf32_le")
+    write_iq_capture(tmp_path / "cap", IqScene("walker-car", 1), config)
+    fe = FrontendConfig(workers=1)
+    result = process_capture(tmp_path / "cap", fe)
+    m = result.measurements
+    for rid in np.unique(m.receiver):
+        t = m.t_s[m.receiver == rid]
+        assert np.all(np.diff(t) > 0), rid
+    write_dopplers(tmp_path / "dopplers.csv", m)       # its reader accepts it
+    back = read_dopplers(tmp_path / "dopplers.csv")
+    assert len(back.t_s) == len(m.t_s)
+    raw = result.raw
+    for rid in np.unique(m.receiver):
+        mine = m.receiver == rid
+        followed = dict(zip(np.round(raw.t_s[raw.receiver == rid], 6), raw.doppler_hz[raw.receiver == rid]))
+        for t, f in zip(m.t_s[mine], m.doppler_hz[mine]):
+            if round(t, 6) in followed:
+                assert abs(f - followed[round(t, 6)]) < 4.0 / fe.window_s, (rid, t)

@@ -484,8 +484,18 @@ def detections_table(per_receiver: dict) -> Detections:
 
 
 def _smooth_receiver(config, steps, results_by_t):
-    """Smoothed (t, f, snr) of one receiver from its tracker steps (batch)."""
+    """Smoothed (t, f, snr) of one receiver from its tracker steps (batch).
+
+    Each Doppler track is smoothed on its own.  Where tracks overlap in time
+    (a track confirmed late brings its history, which the track followed
+    until then also covers), one row per instant is kept: a measured row of
+    the track the tracker followed at that instant first, then another
+    track's measured row, then a filled one; among equals, the older track.
+    The rows come out in time order.
+    """
     c = config
+    followed = {round(st.t_s, 9): st.track for st in steps if st.track >= 0 and np.isfinite(st.f_hz)}
+    best = {}   # instant -> (rank, t, f, snr)
     # Group associated detections by track; confirmed tracks bring their history.
     tracks = {}
     for st in steps:
@@ -496,8 +506,7 @@ def _smooth_receiver(config, steps, results_by_t):
             rows[round(t, 9)] = (t, f, s)
         if np.isfinite(st.f_hz):
             rows[round(st.t_s, 9)] = (st.t_s, st.f_hz, st.snr_db)
-    out_t, out_f, out_s = [], [], []
-    for rows in tracks.values():
+    for track_id, rows in tracks.items():
         items = sorted(rows.values())
         t_meas = np.array([r[0] for r in items])
         grid = np.round((t_meas - t_meas[0]) / c.hop_s).astype(int)
@@ -532,10 +541,12 @@ def _smooth_receiver(config, steps, results_by_t):
             else:  # SNR of the CAF at the filled Doppler
                 res = results_by_t.get(round(t, 9))
                 s = res.snr_at(xs[j, 0]) if res else 0.0
-            out_t.append(t)
-            out_f.append(xs[j, 0])
-            out_s.append(s)
-    return out_t, out_f, out_s
+            key = round(t, 9)
+            rank = (2 if followed.get(key) == track_id else 1) if measured[j] else 0
+            if key not in best or rank > best[key][0]:
+                best[key] = (rank, t, xs[j, 0], s)
+    rows = [best[key][1:] for key in sorted(best)]
+    return [r[0] for r in rows], [r[1] for r in rows], [r[2] for r in rows]
 
 
 def process_capture(capture_dir, config: FrontendConfig = FrontendConfig(), progress=False) -> FrontendResult:
