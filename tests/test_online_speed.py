@@ -1,0 +1,90 @@
+"""The online tracker's speed-ups keep its numbers (issues 14, 15).
+
+Every output of :class:`dtrack.backend.online.OnlineTracker` (the causal
+estimates, covariances, protection levels, the hypotheses' table and their
+end state, the rebuilds, the background work's log and the last online
+estimate of every state) is compared with the code before the speed-ups:
+``tests/data/online_before.npz``, written by that code (commit 4cad9fd) with
+``python tests/test_online_speed.py`` on the same simulated cases.  The cases
+re-check near-tied start-up hypotheses, re-run the initialiser, switch or
+re-seed, and recover from failed updates (2-D and 3-D), so each path the
+speed-ups touch is pinned.  Speed itself is measured in bench/.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dtrack.backend.config import BackendConfig  # noqa: E402
+from dtrack.backend.noise import resolve_noise  # noqa: E402
+from dtrack.backend.online import OnlineTracker  # noqa: E402
+from dtrack.sim import DopplerSimConfig, Scenario, simulate_dopplers  # noqa: E402
+from dtrack.types import DopplerMeasurements, batches_from_measurements  # noqa: E402
+
+REFERENCE = Path(__file__).parent / "data" / "online_before.npz"
+
+#: (name, flight, site, seed, seconds of data, steps whose update fails)
+CASES = (("V0", "V", "paper", 0, 12.0, ()),
+         ("L3_fail", "L", "paper", 3, 9.0, (40, 41, 90)),
+         ("U2_3d", "U", "3d", 2, 8.0, (60,)))
+
+
+def online_outputs(flight, site_name, seed, t_max_s, fail_steps) -> dict:
+    """Every output of the online tracker on one simulated case, as arrays."""
+    site, f, rng = Scenario(flight, site_name, seed).build()
+    meas, _, _ = simulate_dopplers(site, f, rng, DopplerSimConfig())
+    keep = meas.t_s <= t_max_s
+    meas = DopplerMeasurements(meas.t_s[keep], meas.receiver[keep], meas.doppler_hz[keep])
+    cfg = resolve_noise(dataclasses.replace(BackendConfig(), background_units=200), capture=False)
+
+    def fail(step):
+        if step in fail_steps:
+            raise RuntimeError("simulated failure")
+
+    tr = OnlineTracker(site, cfg, fail_hook=fail)
+    for b in batches_from_measurements(meas):
+        tr.push(b)
+    res, _ = tr.finish(smooth=False)
+    out = {"t_s": res.t_s, "p": res.position_m, "v": res.velocity_mps, "cov": res.covariance_m2,
+           "hpl": res.hpl_m, "x_online": res.x_online, "work_units": res.steps["work_units"],
+           "startup_s": np.array(res.startup_s),
+           "alt_t": res.alternatives["t_s"], "alt_h": res.alternatives["hypothesis"],
+           "alt_e": res.alternatives["emitted"], "alt_w": res.alternatives["weight"],
+           "alt_p": res.alternatives["p"],
+           "rebuild_t": np.array([r["t_s"] for r in res.rebuilds]),
+           "rebuild_cost": np.array([r.get("cost", np.nan) for r in res.rebuilds], dtype=float),
+           "hyp_cost": np.array([h.cost for h in res.hypotheses]),
+           "hyp_best": np.array(res.hypothesis_best),
+           "task_steps": np.array([(t["first_step"], t["last_step"], t["units"]) for t in tr.tasks]).reshape(-1, 3)}
+    for i, h in enumerate(res.hypotheses):
+        out[f"hyp{i}_x"] = h.x
+    return out
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_online_outputs_equal_the_code_before(case):
+    name, *args = case
+    ref = np.load(REFERENCE)
+    got = online_outputs(*args)
+    keys = sorted(k[len(name) + 1:] for k in ref.files if k.startswith(name + "/"))
+    assert sorted(got) == keys
+    for k in keys:
+        a, b = got[k], ref[f"{name}/{k}"]
+        assert a.shape == b.shape, k
+        # the same arithmetic: equal to float rounding (1e-9 of the value, or 1e-9 absolute)
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=k)
+
+
+if __name__ == "__main__":
+    arrays = {}
+    for name, *args in CASES:
+        arrays.update({f"{name}/{k}": v for k, v in online_outputs(*args).items()})
+    np.savez_compressed(REFERENCE, **arrays)
+    print(f"wrote {REFERENCE}: {len(arrays)} arrays")
