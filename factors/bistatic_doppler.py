@@ -245,24 +245,38 @@ def doppler_error(measured_hz: float, geom: DopplerGeometry, start_offset_s: flo
     error : ndarray, shape (1,)
     jacobians : list of ndarray, shape (1, dim), one per key
     """
+    e, jac = _doppler_terms(measured_hz, geom, start_offset_s, end_offset_s, layout,
+                            [[float(c) for c in x] for x in variables])
+    return np.array([e]), [np.array([j]) for j in jac]
+
+
+def _doppler_terms(measured_hz, geom, start_offset_s, end_offset_s, layout, variables):
+    """:func:`doppler_error` in Python floats: ``e`` and one Jacobian row per key.
+
+    ``variables`` are lists of floats.  The one implementation of the
+    residual (:func:`doppler_error` and the GTSAM callback wrap it); plain
+    floats because GTSAM calls the callback once per linearisation and NumPy's
+    per-call overhead on 3-vectors would dominate.
+    """
     d = geom.dim
-    vals = variables
-    for x in vals:
+    for x in variables:
         if len(x) != d:
             raise ValueError(f"variable of size {len(x)} where the factor expects {d}")
-
-    def lifted(role):
-        i = layout.slot[role]
+    slot = layout.slot
+    lifted = []
+    for role in range(4):
+        i = slot[role]
         if i < 0:
-            return (0.0, 0.0, 0.0)
-        x = vals[i]
+            lifted.append((0.0, 0.0, 0.0))
+            continue
+        x = variables[i]
         if d == 2:
             # positions (roles 0, 2) at the known altitude, velocities (1, 3) level
             # (geometry.lift_planar / lift_planar_velocity for one point)
-            return (float(x[0]), float(x[1]), geom.altitude_m if role in (0, 2) else 0.0)
-        return (float(x[0]), float(x[1]), float(x[2]))
-
-    p_a, v_a, p_b, v_b = lifted(0), lifted(1), lifted(2), lifted(3)
+            lifted.append((x[0], x[1], geom.altitude_m if role in (0, 2) else 0.0))
+        else:
+            lifted.append((x[0], x[1], x[2]))
+    p_a, v_a, p_b, v_b = lifted
     if geom.window_s == 0:
         p_b, v_b = p_a, v_a
     h, terms = predict_doppler_point(p_a, v_a, p_b, v_b, start_offset_s, end_offset_s,
@@ -270,23 +284,25 @@ def doppler_error(measured_hz: float, geom: DopplerGeometry, start_offset_s: flo
                                      geom.wavelength_m, geom.window_s)
     jac = [[0.0] * d for _ in layout.keys]
     for role, term in enumerate(terms):
-        i = layout.slot[role]
+        i = slot[role]
         if i >= 0:
             acc = jac[i]
             for c in range(d):
                 acc[c] += term[c]
-    return np.array([h - measured_hz]), [np.array([j]) for j in jac]
+    return h - measured_hz, jac
 
 
 def _error_function(measured_hz, geom, start_offset_s, end_offset_s, layout, this, values, H):
-    d = geom.dim
-    variables = [values.atVector(k) for k in layout.keys]
-    error, jacobians = doppler_error(measured_hz, geom, start_offset_s, end_offset_s, layout,
-                                     variables)
+    e, jac = _doppler_terms(measured_hz, geom, start_offset_s, end_offset_s, layout,
+                            [values.atVector(k).tolist() for k in layout.keys])
     if H is not None:
-        for i, j in enumerate(jacobians):
-            H[i] = guarded_jacobian(j, 1, d)
-    return error
+        # one array for all keys, checked as guarded_jacobian checks each (shape by construction)
+        rows = np.array(jac, dtype=float)
+        if not np.isfinite(rows.sum(axis=1)).all():
+            raise ValueError("Jacobian has non-finite entries")
+        for i in range(len(jac)):
+            H[i] = rows[i:i + 1]
+    return np.array([e])
 
 
 def doppler_factor(measured_hz: float, geom: DopplerGeometry, start_index: int, end_index: int,
