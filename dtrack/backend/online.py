@@ -227,6 +227,11 @@ class OnlineTracker:
         p = gtsam.ISAM2Params()
         p.setRelinearizeThreshold(self.config.relinearize_threshold)
         p.relinearizeSkip = 1
+        # iSAM2 leaves a null slot per removed (marginalised) factor and, by
+        # default, appends new factors after them: its factor list, and the
+        # per-update work that walks it, grow with the flight.  Reusing the
+        # slots keeps the step's cost and memory flat (the same numbers).
+        p.findUnusedFactorSlots = True
         return p
 
     def _timestamps(self, ks):
