@@ -296,10 +296,11 @@ def _error_function(measured_hz, geom, start_offset_s, end_offset_s, layout, thi
     e, jac = _doppler_terms(measured_hz, geom, start_offset_s, end_offset_s, layout,
                             [values.atVector(k).tolist() for k in layout.keys])
     if H is not None:
-        # one array for all keys, checked as guarded_jacobian checks each (shape by construction)
-        rows = np.array(jac, dtype=float)
-        if not np.isfinite(rows.sum(axis=1)).all():
-            raise ValueError("Jacobian has non-finite entries")
+        # checked as guarded_jacobian checks each (the shapes hold by construction)
+        for row in jac:
+            if not math.isfinite(sum(row)):
+                raise ValueError("Jacobian has non-finite entries")
+        rows = np.array(jac, dtype=float)  # one array for all keys
         for i in range(len(jac)):
             H[i] = rows[i:i + 1]
     return np.array([e])

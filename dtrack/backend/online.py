@@ -422,7 +422,19 @@ class OnlineTracker:
         """Copy the smoother's current estimates of the states it still holds."""
         est = self.smoother.calculateEstimate()
         d = self.dim
-        for k in range(self._window_first, self._n_added):
+        # The smoother holds a contiguous run of states ending at the newest
+        # (added in order, marginalised oldest first): two array reads, not
+        # two calls per state.
+        p = gtsam.utilities.extractVectors(est, "p")
+        v = gtsam.utilities.extractVectors(est, "v")
+        first = self._n_added - len(p)
+        if (len(p) == len(v) and first >= self._window_first and len(p)
+                and est.exists(P(first)) and est.exists(V(self._n_added - 1))):
+            self._x[first:self._n_added, :d] = p
+            self._x[first:self._n_added, d:] = v
+            self._window_first = first
+            return
+        for k in range(self._window_first, self._n_added):  # pragma: no cover - not contiguous
             if est.exists(P(k)):
                 self._x[k, :d] = est.atVector(P(k))
                 self._x[k, d:] = est.atVector(V(k))
