@@ -39,10 +39,23 @@ def _config(units):
 
 
 def _run(site, meas, units, monkeypatch=None, slow=None):
-    """Run the tracker; count the states linearised/costed per step and on the emitting path."""
+    """Run the tracker to its end (a start-up solved in slices lets batches
+    wait: :meth:`OnlineTracker.finish` steps them); count the states
+    linearised/costed per step and on the emitting path."""
     per_step, on_path, largest = {}, [0], [0]
     state = {"step": None, "emitting": False}
     if monkeypatch is not None:
+        step_batch = OnlineTracker._step_batch
+
+        def stepping(self, batch):
+            # a step: its emitting path until on_emit, then its background work
+            state["step"], state["emitting"] = self._step + 1, True
+            try:
+                return step_batch(self, batch)
+            finally:
+                state["step"], state["emitting"] = None, False
+
+        monkeypatch.setattr(OnlineTracker, "_step_batch", stepping)
         lin, cost = Problem.linearize, Problem.cost
 
         def counted(fn, name):
@@ -64,11 +77,9 @@ def _run(site, meas, units, monkeypatch=None, slow=None):
         state["emitting"] = False
 
     tr = OnlineTracker(site, _config(units), on_emit=emitted)
-    for i, b in enumerate(batches_from_measurements(meas)):
-        started = tr.init is not None
-        state["step"], state["emitting"] = (i, True) if started else (None, False)
+    for b in batches_from_measurements(meas):
         tr.push(b)
-        state["emitting"] = False
+    tr.finish(smooth=False)
     return tr, per_step, on_path[0], largest[0]
 
 
@@ -104,9 +115,12 @@ def test_sliced_budget_and_result():
 def test_work_per_step_is_bounded_and_off_the_emitting_path(case, monkeypatch):
     site, meas = case
     tr, per_step, on_path, largest = _run(site, meas, BUDGET, monkeypatch)
-    assert tr.tasks, "the case must exercise the background work"
+    background = [t for t in tr.tasks if t["kind"] != "start-up"]
+    assert background, "the case must exercise the background work"
     # the work was split over several steps, and some steps did work
-    assert max(t["last_step"] - t["first_step"] for t in tr.tasks) >= 5
+    assert max(t["last_step"] - t["first_step"] for t in background) >= 5
+    # the start-up's solve was split over several pushes too
+    assert [t["slices"] for t in tr.tasks if t["kind"] == "start-up"][0] > 1
     # nothing heavy before a step's estimate is emitted
     assert on_path == 0
     # per step: the budget plus at most one piece of each kind in progress
@@ -114,17 +128,19 @@ def test_work_per_step_is_bounded_and_off_the_emitting_path(case, monkeypatch):
     bound = BUDGET + 2 * largest
     assert max(per_step.values()) <= bound, (max(per_step.values()), bound)
     units = tr.emitted["work_units"][1:]
-    pieces = max(t["largest_piece"] for t in tr.tasks)
+    pieces = max(t["largest_piece"] for t in background)
     assert np.nanmax(units) <= BUDGET + 2 * pieces
     # the unbounded baseline does a whole re-check in one step
     monkeypatch.undo()
     tr0, per_step0, _, _ = _run(site, meas, 0, monkeypatch)
     assert all(t["first_step"] == t["last_step"] for t in tr0.tasks)
+    assert [t["slices"] for t in tr0.tasks if t["kind"] == "start-up"] == [1]
     assert max(per_step0.values()) > 4 * bound
 
 
 def test_same_track_whatever_the_speed(case, monkeypatch):
-    """Slowing different parts of the machine changes nothing: adoption is counted in work."""
+    """Slowing different parts of the machine changes nothing: adoption is counted in work
+    (the start-up's slices and when waiting batches are stepped follow the time; the track does not)."""
     site, meas = case
     runs = []
     for slow in ("linearize", "cost"):

@@ -62,7 +62,9 @@ def online_outputs(flight, site_name, seed, t_max_s, fail_steps) -> dict:
            "rebuild_cost": np.array([r.get("cost", np.nan) for r in res.rebuilds], dtype=float),
            "hyp_cost": np.array([h.cost for h in res.hypotheses]),
            "hyp_best": np.array(res.hypothesis_best),
-           "task_steps": np.array([(t["first_step"], t["last_step"], t["units"]) for t in tr.tasks]).reshape(-1, 3)}
+           # the background work's log (the start-up's own entry is newer than the reference)
+           "task_steps": np.array([(t["first_step"], t["last_step"], t["units"]) for t in tr.tasks
+                                   if t["kind"] != "start-up"]).reshape(-1, 3)}
     for i, h in enumerate(res.hypotheses):
         out[f"hyp{i}_x"] = h.x
     return out

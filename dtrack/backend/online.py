@@ -29,6 +29,7 @@ hop-by-hop stream).
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field, replace
 from typing import ClassVar, Iterable
 
@@ -39,8 +40,7 @@ from dtrack.backend.batch import levenberg_marquardt, lm_steps, marginal_covaria
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.graph import Problem, build_problem
 from dtrack.backend.hypotheses import Hypothesis, best, distinct, within
-from dtrack.backend.initialiser import (InitResult, extend_by_dead_reckoning_steps, initialise,
-                                       initialise_steps)
+from dtrack.backend.initialiser import InitResult, extend_by_dead_reckoning_steps, initialise_steps
 from dtrack.backend.integrity import hypothesis_weights, mixture_covariance, mixture_protection_level_m
 from dtrack.backend.models import StateGrid, infer_step_s
 from dtrack.backend.slices import Sliced
@@ -139,6 +139,11 @@ class Columns:
         return self.n
 
 
+#: Wall time a push spends, about, on a start-up solved in slices and on the
+#: batches that waited for it (:meth:`OnlineTracker._catch_up`), s.
+CATCH_UP_S = 0.02
+
+
 class OnlineTracker:
     """Fixed-lag smoothing instant by instant (see the module doc).
 
@@ -169,6 +174,8 @@ class OnlineTracker:
         self.fail_hook = fail_hook
         self.on_emit = on_emit
         self._buffer: list[MeasurementBatch] = []
+        self._startup: Sliced | None = None    # the start-up's solve while it runs in slices
+        self._backlog: deque[MeasurementBatch] = deque()  # batches that arrived meanwhile, in order
         # every Doppler since the start-up (for the re-checks and the final graph), compactly
         self._rows = Columns(t_s=(), receiver=(), doppler_hz=())
         self._receiver_index = {r: i for i, r in enumerate(site.receiver_ids)}
@@ -274,8 +281,18 @@ class OnlineTracker:
 
     # ------------------------------------------------------------ start-up
 
-    def _start(self):
-        t_start = time.perf_counter()
+    def _start(self, whole: bool = False):
+        """Begin the start-up on the buffered batches (module doc, 1).
+
+        The initialiser's solve re-solves the whole buffer, far more than one
+        step may take: with ``config.background_units > 0`` (and not
+        ``whole``) it runs as a generator of work, that many units per push
+        (:meth:`_advance_startup`); the batches that arrive meanwhile wait in
+        order and are stepped once it is done, one extra per push
+        (:meth:`_push`).  The start-up solves the same buffer and every batch
+        is stepped in the same order either way, so the track is the same;
+        only the wall time at which the first estimates leave differs.
+        """
         meas = DopplerMeasurements.from_batches(self._buffer)
         if len(np.unique(meas.t_s)) < 2:
             raise InsufficientDataError(
@@ -284,13 +301,34 @@ class OnlineTracker:
         meas, dropped = screen_receivers(self.site, meas, self.config)
         self.dropped = dropped
         self._excluded = {d.receiver for d in dropped}
-        buf = [self._without_excluded(b) for b in self._buffer]
         step = infer_step_s(meas.t_s, meas.receiver)
         head = build_problem(self.site, meas, self.config, step_s=step)
         self._head = head
         self.grid = head.grid
         self.dim = head.dim
-        self.init = initialise(head, horizon_s=np.inf)
+        self._startup = Sliced(initialise_steps(head, horizon_s=np.inf), "start-up")
+        self._startup.first_step = self._step
+        if whole or self.config.background_units <= 0:
+            self._advance_startup(0)
+
+    def _advance_startup(self, units: int):
+        """Advance the start-up's solve by ``units`` (0: to its end); complete it when it ends."""
+        task = self._startup
+        t0 = time.perf_counter()
+        task.advance(units)
+        if not task.done:
+            return
+        self._startup = None
+        self.tasks.append({"kind": "start-up", "first_step": task.first_step, "last_step": self._step,
+                           "units": task.units, "largest_piece": task.largest,
+                           "slices": task.slices, "cpu_s": task.cpu_s})
+        self._complete_startup(task.result, t0)
+
+    def _complete_startup(self, init: InitResult, t_start: float):
+        """Seed the smoother from the start-up's solution and emit the first estimate."""
+        head = self._head
+        buf = [self._without_excluded(b) for b in self._buffer]
+        self.init = init
         x = self.init.x
         if not (np.all(np.isfinite(x)) and np.isfinite(self.init.cost)):
             raise NumericalError("the start-up found no finite solution: the Dopplers do not determine a start")
@@ -320,12 +358,19 @@ class OnlineTracker:
         self._reinit_minima = None
         self._reinit_horizon_s = 0.0
         # the first causal estimate: the newest buffered instant, from the start-up
-        # solve; its latency is the whole start-up processing
+        # solve; its latency is the start-up's processing in this push
         try:
             self._emit_from_smoother(buf[-1].t_s, latency_ms=np.nan)
         except RuntimeError as exc:
             raise NumericalError(f"the start-up gave a non-finite estimate ({exc})") from None
         self.emitted["latency_ms"][-1] = (time.perf_counter() - t_start) * 1e3
+
+    def take_backlog(self) -> list[MeasurementBatch]:
+        """The batches pushed since the start-up began and not stepped yet
+        (after a failed start-up: the stream goes on from them), removed."""
+        out = list(self._backlog)
+        self._backlog.clear()
+        return out
 
     def _seed_smoother(self, problem: Problem, x, first_state: int, prior=None):
         """A fresh smoother holding ``problem``'s graph from ``first_state`` on."""
@@ -459,10 +504,11 @@ class OnlineTracker:
             self.elapsed_s += time.perf_counter() - t_push
 
     def _push(self, batch: MeasurementBatch):
-        if not np.isfinite(self._span[0]):
-            self._span[0] = batch.t_s
-        self._span[1] = batch.t_s
+        if self._startup is not None or self._backlog:
+            self._catch_up(batch)
+            return
         if self.init is None:
+            self._note_span(batch)
             self._buffer.append(batch)
             self._buffer_receivers.update(batch.receiver)
             # the start-up waits for its seconds and for Dopplers of enough receivers
@@ -470,6 +516,41 @@ class OnlineTracker:
                     and len(self._buffer_receivers) >= receivers_needed(self.site)):
                 self._start()
             return
+        self._step_batch(batch)
+
+    def _catch_up(self, batch: MeasurementBatch):
+        """While the start-up solves in slices, or the batches that waited for
+        it are stepped: queue ``batch``, then work for about ``CATCH_UP_S``.
+
+        The start-up advances a quarter of ``config.background_units`` at a
+        time; once it is done the oldest waiting batches are stepped, at least
+        two per push (so the queue shrinks) and more while the time lasts.
+        Time decides only *when* things happen: the start-up's solution does
+        not depend on its slicing, and each batch is stepped in order with its
+        own budget of background work, so the track is the same on any
+        machine and under any load.
+        """
+        self._backlog.append(batch)
+        t_end = time.perf_counter() + CATCH_UP_S
+        units = max(1, self.config.background_units // 4)
+        while self._startup is not None:
+            self._advance_startup(units)
+            if time.perf_counter() >= t_end:
+                return
+        stepped = 0
+        while self._backlog and (stepped < 2 or time.perf_counter() < t_end):
+            self._step_batch(self._backlog.popleft())
+            stepped += 1
+
+    def _note_span(self, batch: MeasurementBatch):
+        if not np.isfinite(self._span[0]):
+            self._span[0] = batch.t_s
+        self._span[1] = batch.t_s
+
+    def _step_batch(self, batch: MeasurementBatch):
+        """One step (module doc, 3): emit the estimate at the batch's instant,
+        then do one step's share of the background work."""
+        self._note_span(batch)
         batch = self._without_excluded(batch)
         t0 = time.perf_counter()
         c0 = time.process_time()
@@ -794,11 +875,15 @@ class OnlineTracker:
     def finish(self, smooth: bool = True):
         """Flush a short case's buffer and return the online result and the
         smoothed batch solution of the whole graph (:class:`~dtrack.backend.batch.BatchResult`)."""
-        if self.init is None:
+        if self._startup is not None:
+            self._advance_startup(0)
+        elif self.init is None:
             if not self._buffer:
                 raise InsufficientDataError("no Doppler measurements to track")
             # a case shorter than the start-up: the start-up solves what there is
-            self._start()
+            self._start(whole=True)
+        while self._backlog:
+            self._step_batch(self._backlog.popleft())
         if self.smoother is not None:
             self._record_window()
         full = self._problem_of_rows()

@@ -40,6 +40,7 @@ Before and around that (:func:`track_measurements`):
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field, replace
 from typing import Iterable
 
@@ -406,7 +407,12 @@ def run_online(site: Site, batches: Iterable[MeasurementBatch], config: BackendC
     config = resolve_noise(config, capture=False)
     results, dropped, errors = [], [], []
     tracker, last_t = None, None
-    for batch in batches:
+    stream = iter(batches)
+    retry: deque = deque()  # batches a failed start-up had not consumed, to start again from
+    while True:
+        batch = retry.popleft() if retry else next(stream, None)
+        if batch is None:
+            break
         if tracker is not None and batch.t_s - last_t > config.max_gap_s:
             _finish_segment(site, tracker, config, results, dropped, errors)
             tracker = None
@@ -416,8 +422,11 @@ def run_online(site: Site, batches: Iterable[MeasurementBatch], config: BackendC
             tracker.push(batch)
         except DtrackError as exc:
             # the start-up failed on these seconds: they are left out, and
-            # the next batch starts again (a re-initialisation)
+            # the next batch starts again (a re-initialisation); a start-up
+            # solved in slices fails some pushes after its last batch, and the
+            # batches pushed meanwhile are the next ones
             _leave_out(tracker, exc, dropped, errors)
+            retry.extendleft(reversed(tracker.take_backlog()))
             tracker = None
         last_t = batch.t_s
     if tracker is not None:
