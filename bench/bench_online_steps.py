@@ -4,12 +4,14 @@
     nice -n 10 python bench/bench_online_steps.py out/demo/case [--units 1000]
 
 Runs :class:`dtrack.backend.online.OnlineTracker` on the case twice: with the
-background work in bounded slices (``--units``, the configuration's default)
-and with the baseline that runs each re-check whole in the step that starts it
-(``background_units = 0``).  Prints, per run, p50 / p99 / max of the emitting
-path (wall and CPU) and of the whole step (wall and CPU), the ratios of the
-whole step's CPU p99 and max to the baseline's, and the load average (the
-development machine is shared: CPU times are the figures to compare).
+background work and the start-up's solve in bounded slices (``--units``, the
+configuration's default) and with the baseline that runs the start-up and each
+re-check whole in the push that starts it (``background_units = 0``).  Prints,
+per run, p50 / p99 / max of the emitting path (wall and CPU), of the whole
+step (wall and CPU; per emitted estimate after the first) and of the whole
+push (every push, the start-up's included, timed from outside), the ratios of
+the CPU p99 and max to the baseline's, and the load average (the development
+machine is shared: CPU times are the figures to compare).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import argparse
 import dataclasses
 import os
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -35,9 +38,17 @@ from dtrack.types import batches_from_measurements  # noqa: E402
 def run(site, meas, units):
     cfg = resolve_noise(dataclasses.replace(BackendConfig(), background_units=units), capture=False)
     tr = OnlineTracker(site, cfg)
+    push_ms, push_cpu_ms = [], []
     for b in batches_from_measurements(meas):
+        t, c = time.perf_counter(), time.process_time()
         tr.push(b)
-    return {c: np.asarray(tr.emitted[c][1:]) for c in ("latency_ms", "cpu_ms", "step_ms", "step_cpu_ms")}
+        push_ms.append((time.perf_counter() - t) * 1e3)
+        push_cpu_ms.append((time.process_time() - c) * 1e3)
+    tr.finish(smooth=False)  # steps any batch still waiting (none on a case longer than the start-up's catch-up)
+    out = {c: np.asarray(tr.emitted[c][1:]) for c in ("latency_ms", "cpu_ms", "step_ms", "step_cpu_ms")}
+    # every push from the first, the start-up's included (what a live consumer waits for)
+    out["push_ms"], out["push_cpu_ms"] = np.asarray(push_ms), np.asarray(push_cpu_ms)
+    return out
 
 
 def main(argv=None):
@@ -54,11 +65,13 @@ def main(argv=None):
         q = {c: np.percentile(v, [50, 99, 100]) for c, v in r.items()}
         print(f"{name} (background_units {units}), {len(r['step_ms'])} steps, load {os.getloadavg()[0]:.1f}:")
         for c, label in (("latency_ms", "emitting path wall"), ("cpu_ms", "emitting path CPU"),
-                         ("step_ms", "whole step wall"), ("step_cpu_ms", "whole step CPU")):
+                         ("step_ms", "whole step wall"), ("step_cpu_ms", "whole step CPU"),
+                         ("push_ms", "whole push wall"), ("push_cpu_ms", "whole push CPU")):
             print(f"  {label:20s} p50 {q[c][0]:7.1f}  p99 {q[c][1]:7.1f}  max {q[c][2]:7.1f} ms")
-    a, b = res["sliced"]["step_cpu_ms"], res["baseline whole re-checks"]["step_cpu_ms"]
-    print(f"whole step CPU, sliced / baseline: p99 {np.percentile(a, 99) / np.percentile(b, 99):.3f}, "
-          f"max {a.max() / b.max():.3f}")
+    for c in ("step_cpu_ms", "push_cpu_ms"):
+        a, b = res["sliced"][c], res["baseline whole re-checks"][c]
+        print(f"{c}, sliced / baseline: p99 {np.percentile(a, 99) / np.percentile(b, 99):.3f}, "
+              f"max {a.max() / b.max():.3f}")
     return 0
 
 

@@ -140,8 +140,8 @@ class Columns:
 
 
 #: Wall time a push spends, about, on a start-up solved in slices and on the
-#: batches that waited for it (:meth:`OnlineTracker._catch_up`), s.
-CATCH_UP_S = 0.02
+#: batches that waited for it (:meth:`OnlineTracker._work_pending`), s.
+CATCH_UP_S = 0.015
 
 
 class OnlineTracker:
@@ -504,8 +504,9 @@ class OnlineTracker:
             self.elapsed_s += time.perf_counter() - t_push
 
     def _push(self, batch: MeasurementBatch):
-        if self._startup is not None or self._backlog:
-            self._catch_up(batch)
+        if self.pending:
+            self._backlog.append(batch)
+            self._work_pending(CATCH_UP_S, min_steps=1)
             return
         if self.init is None:
             self._note_span(batch)
@@ -518,27 +519,43 @@ class OnlineTracker:
             return
         self._step_batch(batch)
 
-    def _catch_up(self, batch: MeasurementBatch):
-        """While the start-up solves in slices, or the batches that waited for
-        it are stepped: queue ``batch``, then work for about ``CATCH_UP_S``.
+    @property
+    def pending(self) -> bool:
+        """Whether a start-up solve in slices or batches waiting for it remain (:meth:`catch_up`)."""
+        return self._startup is not None or bool(self._backlog)
+
+    def catch_up(self, budget_s: float | None = None) -> bool:
+        """Work on what is pending for about ``budget_s`` (default ``CATCH_UP_S``),
+        without a new batch: a live consumer calls it while no batch arrives.
+        Returns :attr:`pending`."""
+        t_push = time.perf_counter()
+        try:
+            self._work_pending(CATCH_UP_S if budget_s is None else budget_s, min_steps=0)
+        finally:
+            self.elapsed_s += time.perf_counter() - t_push
+        return self.pending
+
+    def _work_pending(self, budget_s: float, min_steps: int):
+        """Advance a start-up solved in slices, then step the batches that
+        waited for it, for about ``budget_s`` (at least ``min_steps`` steps).
 
         The start-up advances a quarter of ``config.background_units`` at a
-        time; once it is done the oldest waiting batches are stepped, at least
-        two per push (so the queue shrinks) and more while the time lasts.
-        Time decides only *when* things happen: the start-up's solution does
-        not depend on its slicing, and each batch is stepped in order with its
-        own budget of background work, so the track is the same on any
-        machine and under any load.
+        time; once it is done the oldest waiting batches are stepped while the
+        time lasts (a push steps at least one, so the queue shrinks as soon
+        as a step takes less than ``CATCH_UP_S``; :meth:`finish` steps what
+        still waits).  Time decides only *when* things happen: the start-up's
+        solution does not depend on its slicing, and each batch is stepped in
+        order with its own budget of background work, so the track is the
+        same on any machine and under any load.
         """
-        self._backlog.append(batch)
-        t_end = time.perf_counter() + CATCH_UP_S
+        t_end = time.perf_counter() + budget_s
         units = max(1, self.config.background_units // 4)
         while self._startup is not None:
             self._advance_startup(units)
             if time.perf_counter() >= t_end:
                 return
         stepped = 0
-        while self._backlog and (stepped < 2 or time.perf_counter() < t_end):
+        while self._backlog and (stepped < min_steps or time.perf_counter() < t_end):
             self._step_batch(self._backlog.popleft())
             stepped += 1
 

@@ -23,6 +23,7 @@ import multiprocessing as mp
 import queue
 import time
 import traceback
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -58,19 +59,35 @@ def _worker(site_json: str, config: dict, in_q, out_q):
     tracker = None
     failed = None
     n_out = 0
-    current = {}  # the batch being pushed: its stamp, arrival and start time
+    current = {}  # the batch being pushed: its stamp and start time
+    # stamps and arrivals of the batches pushed and not emitted yet, in order: a
+    # start-up solved in slices emits the instants that waited for it later
+    arrivals: deque = deque()
+
+    def arrival_of(t_s: float):
+        """Stamp and arrival of the batch whose instant is ``t_s`` (on the grid: within half a step)."""
+        tol = tracker.grid.step_s / 2 if tracker.grid is not None else 1e-6
+        while len(arrivals) > 1 and arrivals[0][0] < t_s - tol:
+            arrivals.popleft()
+        return arrivals[0] if arrivals else (current.get("t_s"), 0)
 
     def send_emitted():
         # called by the tracker as soon as it emits, before its background work
         nonlocal n_out
         e = tracker.emitted
         while n_out < tracker.n_emitted:
+            batch_t_s, arrival_ns = arrival_of(float(e["t_s"][n_out]))
             out_q.put(("emit", {"t_s": e["t_s"][n_out], "p": np.asarray(e["p"][n_out]).tolist(),
                                 "v": np.asarray(e["v"][n_out]).tolist(),
                                 "cov": np.asarray(e["cov"][n_out]).tolist(),
-                                "batch_t_s": current["t_s"], "arrival_ns": current["arrival_ns"],
+                                "batch_t_s": batch_t_s, "arrival_ns": arrival_ns,
                                 "step_ms": (time.perf_counter() - current["t0"]) * 1e3, **_status(tracker)}))
             n_out += 1
+
+    def fail(exc):
+        nonlocal failed
+        failed = f"{type(exc).__name__}: {exc}"
+        out_q.put(("error", failed))
 
     try:
         check_observable(site)
@@ -79,7 +96,20 @@ def _worker(site_json: str, config: dict, in_q, out_q):
         failed = f"{type(exc).__name__}: {exc}"
         out_q.put(("error", failed))
     while True:
-        msg = in_q.get()
+        busy = tracker is not None and not failed and tracker.pending
+        try:
+            # while a start-up solved in slices (or what waited for it) is pending,
+            # the time between batches goes to it
+            msg = in_q.get_nowait() if busy else in_q.get()
+        except queue.Empty:
+            current["t0"] = time.perf_counter()
+            try:
+                tracker.catch_up()
+            except Exception as exc:  # noqa: BLE001 - a failed start-up: keep buffering
+                fail(exc)
+                continue
+            send_emitted()
+            continue
         kind = msg[0]
         if kind == "batch":
             _, t_s, rx, f, snr, arrival_ns = msg
@@ -87,12 +117,12 @@ def _worker(site_json: str, config: dict, in_q, out_q):
             batches.append(batch)
             if tracker is None or failed:
                 continue
-            current.update(t_s=t_s, arrival_ns=arrival_ns, t0=time.perf_counter())
+            current.update(t_s=t_s, t0=time.perf_counter())
+            arrivals.append((t_s, arrival_ns))
             try:
                 tracker.push(batch)
             except Exception as exc:  # noqa: BLE001 - e.g. an unobservable start-up: keep buffering
-                failed = f"{type(exc).__name__}: {exc}"
-                out_q.put(("error", failed))
+                fail(exc)
                 continue
             send_emitted()  # the start-up's first estimate (emitted inside the start-up)
             if n_out == 0:
