@@ -90,3 +90,35 @@ if __name__ == "__main__":
         arrays.update({f"{name}/{k}": v for k, v in online_outputs(*args).items()})
     np.savez_compressed(REFERENCE, **arrays)
     print(f"wrote {REFERENCE}: {len(arrays)} arrays")
+
+
+def test_a_failed_sliced_start_up_hands_its_waiting_batches_on(monkeypatch):
+    """A start-up solved in slices fails some pushes after its last batch; the
+    batches pushed meanwhile start the next segment, as when the start-up
+    fails in the push of its last batch (background_units = 0): the same
+    segment left out and the same first causal instant."""
+    from dtrack.backend.tracker import run_online
+    from dtrack.errors import NumericalError
+    site, f, rng = Scenario("V", "paper", 1).build()
+    meas, _, _ = simulate_dopplers(site, f, rng, DopplerSimConfig())
+    keep = meas.t_s <= 10.0
+    meas = DopplerMeasurements(meas.t_s[keep], meas.receiver[keep], meas.doppler_hz[keep])
+    complete = OnlineTracker._complete_startup
+
+    def first_fails(self, init, t_start):
+        calls.append(len(self._backlog))
+        if len(calls) == 1:
+            raise NumericalError("simulated start-up failure")
+        return complete(self, init, t_start)
+
+    monkeypatch.setattr(OnlineTracker, "_complete_startup", first_fails)
+    out = {}
+    for units in (0, 1000):
+        calls = []
+        cfg = dataclasses.replace(BackendConfig(), background_units=units, estimate_noise=False,
+                                  estimate_motion=False)
+        r = run_online(site, batches_from_measurements(meas), cfg)
+        out[units] = ([d.span for d in r.dropped], float(r.online.t_s[0]), calls)
+    assert out[0][:2] == out[1000][:2]
+    assert out[0][0] and out[0][0][0][1] < out[0][1]
+    assert out[0][2] == [0, 0] and out[1000][2][0] > 0  # sliced: batches did wait for the start-up
