@@ -175,6 +175,7 @@ class OnlineTracker:
         self.on_emit = on_emit
         self._buffer: list[MeasurementBatch] = []
         self._startup: Sliced | None = None    # the start-up's solve while it runs in slices
+        self._startup_spent_s = 0.0            # its processing so far (all its pushes), s
         self._backlog: deque[MeasurementBatch] = deque()  # batches that arrived meanwhile, in order
         # every Doppler since the start-up (for the re-checks and the final graph), compactly
         self._rows = Columns(t_s=(), receiver=(), doppler_hz=())
@@ -293,6 +294,7 @@ class OnlineTracker:
         is stepped in the same order either way, so the track is the same;
         only the wall time at which the first estimates leave differs.
         """
+        t_begin = time.perf_counter()
         meas = DopplerMeasurements.from_batches(self._buffer)
         if len(np.unique(meas.t_s)) < 2:
             raise InsufficientDataError(
@@ -308,6 +310,7 @@ class OnlineTracker:
         self.dim = head.dim
         self._startup = Sliced(initialise_steps(head, horizon_s=np.inf), "start-up")
         self._startup.first_step = self._step
+        self._startup_spent_s = time.perf_counter() - t_begin  # processing, over all its pushes
         if whole or self.config.background_units <= 0:
             self._advance_startup(0)
 
@@ -317,15 +320,20 @@ class OnlineTracker:
         t0 = time.perf_counter()
         task.advance(units)
         if not task.done:
+            self._startup_spent_s += time.perf_counter() - t0
             return
         self._startup = None
         self.tasks.append({"kind": "start-up", "first_step": task.first_step, "last_step": self._step,
                            "units": task.units, "largest_piece": task.largest,
                            "slices": task.slices, "cpu_s": task.cpu_s})
-        self._complete_startup(task.result, t0)
+        self._complete_startup(task.result, t0 - self._startup_spent_s)
 
     def _complete_startup(self, init: InitResult, t_start: float):
-        """Seed the smoother from the start-up's solution and emit the first estimate."""
+        """Seed the smoother from the start-up's solution and emit the first estimate.
+
+        ``t_start``: ``time.perf_counter()`` less the start-up's processing so
+        far (its latency is the whole start-up's processing, over all its pushes).
+        """
         head = self._head
         buf = [self._without_excluded(b) for b in self._buffer]
         self.init = init
@@ -358,7 +366,8 @@ class OnlineTracker:
         self._reinit_minima = None
         self._reinit_horizon_s = 0.0
         # the first causal estimate: the newest buffered instant, from the start-up
-        # solve; its latency is the start-up's processing in this push
+        # solve; its latency is the whole start-up's processing (not the wall
+        # time between the pushes that did it)
         try:
             self._emit_from_smoother(buf[-1].t_s, latency_ms=np.nan)
         except RuntimeError as exc:
