@@ -8,7 +8,9 @@ site, seed 0) is simulated once into ``--cache`` and then tracked in a fresh
 process, so each run's peak RSS is its own (imports, the Doppler table and
 the tracker; not the simulator).  Printed per flight: wall time of
 ``track_measurements`` (online, then the final smoothing), the peak RSS and
-the RSS sampled after each minute of flight, and both against the shortest
+the RSS sampled after each minute of flight, the CPU time (all of it and
+until the last batch was consumed: the wall time depends on the shared
+machine's load), and all against the shortest
 flight of the same run (the baseline).  ``--code DIR`` runs another checkout's
 dtrack (e.g. the code before a change) on the same cached flights.
 
@@ -63,6 +65,8 @@ def child(args):
     rss_at = {}
     t_first = float(meas.t_s.min())
 
+    cpu_stream_end = [float("nan")]
+
     def stream():
         next_min = 1
         for b in batches_from_measurements(meas):
@@ -70,13 +74,18 @@ def child(args):
                 rss_at[next_min] = _rss_mb()
                 next_min += 1
             yield b
+        cpu_stream_end[0] = time.process_time()
     rss0 = _rss_mb()
     t0 = time.perf_counter()
+    c0 = time.process_time()
     cfg = BackendConfig(mode=args.mode)
     source = stream() if args.mode == "online" else meas
     r = track_measurements(site, source, cfg)
     wall = time.perf_counter() - t0
-    out = {"wall_s": wall, "rss_start_mb": rss0, "rss_end_mb": _rss_mb(),
+    # CPU time (the machine is shared: wall time depends on the load); "online":
+    # until the last batch was consumed (the final smoothing follows it)
+    out = {"wall_s": wall, "cpu_s": time.process_time() - c0, "cpu_online_s": cpu_stream_end[0] - c0,
+           "rss_start_mb": rss0, "rss_end_mb": _rss_mb(),
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
            "rss_at_minute_mb": rss_at, "timings_s": r.timings_s, "states": int(getattr(r, "n_states", r.problem.n_states)),
            "dopplers": int(len(meas)), "trustworthy": bool(r.test.passed)}
@@ -117,7 +126,8 @@ def main(argv=None):
         first = at.get("1")
         print(f"{m:5g} min: {res['dopplers']:7d} Dopplers, {res['states']:6d} states, wall {res['wall_s']:7.1f} s "
               f"(online {t.get('online', float('nan')):6.1f} s, final smoothing "
-              f"{t.get('final_smoothing', float('nan')):6.1f} s), peak RSS {res['peak_rss_mb']:6.0f} MB, "
+              f"{t.get('final_smoothing', float('nan')):6.1f} s), CPU {res['cpu_s']:7.1f} s (online "
+              f"{res['cpu_online_s']:6.1f} s), peak RSS {res['peak_rss_mb']:6.0f} MB, "
               f"RSS after 1 min {first if first is None else round(first)} MB, at the end "
               f"{res['rss_end_mb']:.0f} MB, trustworthy {res['trustworthy']}")
         series = sorted((int(k), v) for k, v in at.items())
@@ -126,7 +136,8 @@ def main(argv=None):
     if len(rows) > 1:
         m0, r0 = rows[0]
         for m, r in rows[1:]:
-            print(f"ratio {m:g} min / {m0:g} min (same-run baseline): wall {r['wall_s'] / r0['wall_s']:.2f}x "
+            print(f"ratio {m:g} min / {m0:g} min (same-run baseline): wall {r['wall_s'] / r0['wall_s']:.2f}x, "
+                  f"CPU {r['cpu_s'] / r0['cpu_s']:.2f}x "
                   f"for {m / m0:.0f}x the flight; peak RSS {r['peak_rss_mb'] - r0['peak_rss_mb']:+.0f} MB")
     load = os.getloadavg()
     print(f"load average at the end {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")

@@ -36,8 +36,9 @@ CASES = (("V0", "V", "paper", 0, 12.0, ()),
          ("U2_3d", "U", "3d", 2, 8.0, (60,)))
 
 
-def online_outputs(flight, site_name, seed, t_max_s, fail_steps) -> dict:
-    """Every output of the online tracker on one simulated case, as arrays."""
+def online_outputs(flight, site_name, seed, t_max_s, fail_steps, idle=False) -> dict:
+    """Every output of the online tracker on one simulated case, as arrays
+    (``idle``: with calls of :meth:`OnlineTracker.catch_up` between pushes)."""
     site, f, rng = Scenario(flight, site_name, seed).build()
     meas, _, _ = simulate_dopplers(site, f, rng, DopplerSimConfig())
     keep = meas.t_s <= t_max_s
@@ -49,8 +50,10 @@ def online_outputs(flight, site_name, seed, t_max_s, fail_steps) -> dict:
             raise RuntimeError("simulated failure")
 
     tr = OnlineTracker(site, cfg, fail_hook=fail)
-    for b in batches_from_measurements(meas):
+    for i, b in enumerate(batches_from_measurements(meas)):
         tr.push(b)
+        if idle and i % 3 == 0 and tr.pending:
+            tr.catch_up()  # a live consumer's idle time between batches: only when, never what
     res, _ = tr.finish(smooth=False)
     out = {"t_s": res.t_s, "p": res.position_m, "v": res.velocity_mps, "cov": res.covariance_m2,
            "hpl": res.hpl_m, "x_online": res.x_online, "work_units": res.steps["work_units"],
@@ -74,7 +77,7 @@ def online_outputs(flight, site_name, seed, t_max_s, fail_steps) -> dict:
 def test_online_outputs_equal_the_code_before(case):
     name, *args = case
     ref = np.load(REFERENCE)
-    got = online_outputs(*args)
+    got = online_outputs(*args, idle=name == "V0")
     keys = sorted(k[len(name) + 1:] for k in ref.files if k.startswith(name + "/"))
     assert sorted(got) == keys
     for k in keys:
