@@ -7,7 +7,9 @@ instant), as a live front end delivers them, so any Doppler source can feed it
 hop-by-hop stream).
 
 1. Start-up: the first ``startup_s`` seconds of batches are buffered; the
-   global initialiser (:mod:`dtrack.backend.initialiser`) solves them.
+   global initialiser (:mod:`dtrack.backend.initialiser`) solves them, in
+   bounded slices over the next pushes while later batches wait in order
+   (:meth:`OnlineTracker._work_pending`).
 2. The solved buffer seeds a ``gtsam.IncrementalFixedLagSmoother`` (iSAM2
    over the last ``lag_s`` seconds, older states marginalised), with a weak
    prior on the first state (``config.seed_prior_*_std``) only so that the first
@@ -287,12 +289,12 @@ class OnlineTracker:
 
         The initialiser's solve re-solves the whole buffer, far more than one
         step may take: with ``config.background_units > 0`` (and not
-        ``whole``) it runs as a generator of work, that many units per push
-        (:meth:`_advance_startup`); the batches that arrive meanwhile wait in
-        order and are stepped once it is done, one extra per push
-        (:meth:`_push`).  The start-up solves the same buffer and every batch
-        is stepped in the same order either way, so the track is the same;
-        only the wall time at which the first estimates leave differs.
+        ``whole``) it runs as a generator of work, for about ``CATCH_UP_S``
+        per push (:meth:`_work_pending`); the batches that arrive meanwhile
+        wait in order and are stepped once it is done.  The start-up solves
+        the same buffer and every batch is stepped in the same order either
+        way, so the track is the same; only the wall time at which the first
+        estimates leave differs.
         """
         t_begin = time.perf_counter()
         meas = DopplerMeasurements.from_batches(self._buffer)
