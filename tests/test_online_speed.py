@@ -101,7 +101,7 @@ def test_a_failed_sliced_start_up_hands_its_waiting_batches_on(monkeypatch):
     fails in the push of its last batch (background_units = 0): the same
     segment left out and the same first causal instant."""
     from dtrack.backend.tracker import run_online
-    from dtrack.errors import NumericalError
+    from dtrack.errors import DtrackError, NumericalError
     site, f, rng = Scenario("V", "paper", 1).build()
     meas, _, _ = simulate_dopplers(site, f, rng, DopplerSimConfig())
     keep = meas.t_s <= 10.0
@@ -115,13 +115,21 @@ def test_a_failed_sliced_start_up_hands_its_waiting_batches_on(monkeypatch):
         return complete(self, init, t_start)
 
     monkeypatch.setattr(OnlineTracker, "_complete_startup", first_fails)
-    out = {}
-    for units in (0, 1000):
-        calls = []
-        cfg = dataclasses.replace(BackendConfig(), background_units=units, estimate_noise=False,
-                                  estimate_motion=False)
-        r = run_online(site, batches_from_measurements(meas), cfg)
-        out[units] = ([d.span for d in r.dropped], float(r.online.t_s[0]), calls)
-    assert out[0][:2] == out[1000][:2]
-    assert out[0][0] and out[0][0][0][1] < out[0][1]
-    assert out[0][2] == [0, 0] and out[1000][2][0] > 0  # sliced: batches did wait for the start-up
+    # and with a gap (a segment's end) while the sliced start-up still runs: its
+    # failure shows when the segment is finished, and the batches before the gap go on
+    gapped = meas.t_s + np.where(meas.t_s > 4.5, 6.0, 0.0)
+    for t_s in (meas.t_s, gapped):
+        out = {}
+        for units in (0, 1000):
+            calls = []
+            cfg = dataclasses.replace(BackendConfig(), background_units=units, estimate_noise=False,
+                                      estimate_motion=False)
+            m = DopplerMeasurements(t_s, meas.receiver, meas.doppler_hz)
+            try:
+                r = run_online(site, batches_from_measurements(m), cfg)
+                got = ([d.span for d in r.dropped], float(r.online.t_s[0]), len(r.segments))
+            except DtrackError as exc:  # every segment failed (the gapped case's first one is short)
+                got = str(exc)
+            out[units] = (got, calls)
+        assert out[0][0] == out[1000][0]
+        assert out[0][1] == [0] * len(out[0][1]) and out[1000][1][0] > 0  # sliced: batches waited

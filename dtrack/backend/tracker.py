@@ -412,10 +412,18 @@ def run_online(site: Site, batches: Iterable[MeasurementBatch], config: BackendC
     while True:
         batch = retry.popleft() if retry else next(stream, None)
         if batch is None:
-            break
-        if tracker is not None and batch.t_s - last_t > config.max_gap_s:
-            _finish_segment(site, tracker, config, results, dropped, errors)
+            if tracker is None:
+                break
+            retry.extend(_finish_segment(site, tracker, config, results, dropped, errors))
             tracker = None
+            continue
+        if tracker is not None and batch.t_s - last_t > config.max_gap_s:
+            again = _finish_segment(site, tracker, config, results, dropped, errors)
+            tracker = None
+            if again:
+                # they come before this batch (whose gap is checked again after them)
+                retry.extendleft(reversed(again + [batch]))
+                continue
         if tracker is None:
             tracker = OnlineTracker(site, config)
         try:
@@ -429,18 +437,21 @@ def run_online(site: Site, batches: Iterable[MeasurementBatch], config: BackendC
             retry.extendleft(reversed(tracker.take_backlog()))
             tracker = None
         last_t = batch.t_s
-    if tracker is not None:
-        _finish_segment(site, tracker, config, results, dropped, errors)
     return _combine(results, dropped, errors, config)
 
 
-def _finish_segment(site, tracker: OnlineTracker, config, results, dropped, errors):
-    """Finish one online segment and smooth it; a failure leaves it out with its reason."""
+def _finish_segment(site, tracker: OnlineTracker, config, results, dropped, errors) -> list:
+    """Finish one online segment and smooth it; a failure leaves it out with its reason.
+
+    Returns the batches a failed start-up had not consumed (the stream goes on from them).
+    """
     try:
         results.append(_smooth_online(site, tracker, config))
         dropped.extend(tracker.dropped)
+        return []
     except DtrackError as exc:
         _leave_out(tracker, exc, dropped, errors)
+        return tracker.take_backlog()
 
 
 def _leave_out(tracker: OnlineTracker, exc: DtrackError, dropped, errors):
