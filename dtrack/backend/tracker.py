@@ -40,6 +40,7 @@ Before and around that (:func:`track_measurements`):
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field, replace
 from typing import Iterable
 
@@ -409,32 +410,51 @@ def run_online(site: Site, batches: Iterable[MeasurementBatch], config: BackendC
     config = resolve_noise(config, capture=False)
     results, dropped, errors = [], [], []
     tracker, last_t = None, None
-    for batch in batches:
-        if tracker is not None and batch.t_s - last_t > config.max_gap_s:
-            _finish_segment(site, tracker, config, results, dropped, errors)
+    stream = iter(batches)
+    retry: deque = deque()  # batches a failed start-up had not consumed, to start again from
+    while True:
+        batch = retry.popleft() if retry else next(stream, None)
+        if batch is None:
+            if tracker is None:
+                break
+            retry.extend(_finish_segment(site, tracker, config, results, dropped, errors))
             tracker = None
+            continue
+        if tracker is not None and batch.t_s - last_t > config.max_gap_s:
+            again = _finish_segment(site, tracker, config, results, dropped, errors)
+            tracker = None
+            if again:
+                # they come before this batch (whose gap is checked again after them)
+                retry.extendleft(reversed(again + [batch]))
+                continue
         if tracker is None:
             tracker = OnlineTracker(site, config)
         try:
             tracker.push(batch)
         except DtrackError as exc:
             # the start-up failed on these seconds: they are left out, and
-            # the next batch starts again (a re-initialisation)
+            # the next batch starts again (a re-initialisation); a start-up
+            # solved in slices fails some pushes after its last batch, and the
+            # batches pushed meanwhile are the next ones
             _leave_out(tracker, exc, dropped, errors)
+            retry.extendleft(reversed(tracker.take_backlog()))
             tracker = None
         last_t = batch.t_s
-    if tracker is not None:
-        _finish_segment(site, tracker, config, results, dropped, errors)
     return _combine(results, dropped, errors, config)
 
 
-def _finish_segment(site, tracker: OnlineTracker, config, results, dropped, errors):
-    """Finish one online segment and smooth it; a failure leaves it out with its reason."""
+def _finish_segment(site, tracker: OnlineTracker, config, results, dropped, errors) -> list:
+    """Finish one online segment and smooth it; a failure leaves it out with its reason.
+
+    Returns the batches a failed start-up had not consumed (the stream goes on from them).
+    """
     try:
         results.append(_smooth_online(site, tracker, config))
         dropped.extend(tracker.dropped)
+        return []
     except DtrackError as exc:
         _leave_out(tracker, exc, dropped, errors)
+        return tracker.take_backlog()
 
 
 def _leave_out(tracker: OnlineTracker, exc: DtrackError, dropped, errors):

@@ -1,0 +1,135 @@
+"""The online tracker's speed-ups keep its numbers (issues 14, 15).
+
+Every output of :class:`dtrack.backend.online.OnlineTracker` (the causal
+estimates, covariances, protection levels, the hypotheses' table and their
+end state, the rebuilds, the background work's log and the last online
+estimate of every state) is compared with the code before the speed-ups:
+``tests/data/online_before.npz``, written by that code (commit 4cad9fd) with
+``python tests/test_online_speed.py`` on the same simulated cases.  The cases
+re-check near-tied start-up hypotheses, re-run the initialiser, switch or
+re-seed, and recover from failed updates (2-D and 3-D), so each path the
+speed-ups touch is pinned.  Speed itself is measured in bench/.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from dtrack.backend.config import BackendConfig  # noqa: E402
+from dtrack.backend.noise import resolve_noise  # noqa: E402
+from dtrack.backend.online import OnlineTracker  # noqa: E402
+from dtrack.sim import DopplerSimConfig, Scenario, simulate_dopplers  # noqa: E402
+from dtrack.types import DopplerMeasurements, batches_from_measurements  # noqa: E402
+
+REFERENCE = Path(__file__).parent / "data" / "online_before.npz"
+
+#: (name, flight, site, seed, seconds of data, steps whose update fails)
+CASES = (("V0", "V", "paper", 0, 12.0, ()),
+         ("L3_fail", "L", "paper", 3, 9.0, (40, 41, 90)),
+         ("U2_3d", "U", "3d", 2, 8.0, (60,)))
+
+
+def online_outputs(flight, site_name, seed, t_max_s, fail_steps, idle=False) -> dict:
+    """Every output of the online tracker on one simulated case, as arrays
+    (``idle``: with calls of :meth:`OnlineTracker.catch_up` between pushes)."""
+    site, f, rng = Scenario(flight, site_name, seed).build()
+    meas, _, _ = simulate_dopplers(site, f, rng, DopplerSimConfig())
+    keep = meas.t_s <= t_max_s
+    meas = DopplerMeasurements(meas.t_s[keep], meas.receiver[keep], meas.doppler_hz[keep])
+    cfg = resolve_noise(dataclasses.replace(BackendConfig(), background_units=200), capture=False)
+
+    def fail(step):
+        if step in fail_steps:
+            raise RuntimeError("simulated failure")
+
+    tr = OnlineTracker(site, cfg, fail_hook=fail)
+    for i, b in enumerate(batches_from_measurements(meas)):
+        tr.push(b)
+        if idle and i % 3 == 0 and tr.pending:
+            tr.catch_up()  # a live consumer's idle time between batches: only when, never what
+    res, _ = tr.finish(smooth=False)
+    out = {"t_s": res.t_s, "p": res.position_m, "v": res.velocity_mps, "cov": res.covariance_m2,
+           "hpl": res.hpl_m, "x_online": res.x_online, "work_units": res.steps["work_units"],
+           "startup_s": np.array(res.startup_s),
+           "alt_t": res.alternatives["t_s"], "alt_h": res.alternatives["hypothesis"],
+           "alt_e": res.alternatives["emitted"], "alt_w": res.alternatives["weight"],
+           "alt_p": res.alternatives["p"],
+           "rebuild_t": np.array([r["t_s"] for r in res.rebuilds]),
+           "rebuild_cost": np.array([r.get("cost", np.nan) for r in res.rebuilds], dtype=float),
+           "hyp_cost": np.array([h.cost for h in res.hypotheses]),
+           "hyp_best": np.array(res.hypothesis_best),
+           # the background work's log (the start-up's own entry is newer than the reference)
+           "task_steps": np.array([(t["first_step"], t["last_step"], t["units"]) for t in tr.tasks
+                                   if t["kind"] != "start-up"]).reshape(-1, 3)}
+    for i, h in enumerate(res.hypotheses):
+        out[f"hyp{i}_x"] = h.x
+    return out
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_online_outputs_equal_the_code_before(case):
+    name, *args = case
+    ref = np.load(REFERENCE)
+    got = online_outputs(*args, idle=name == "V0")
+    keys = sorted(k[len(name) + 1:] for k in ref.files if k.startswith(name + "/"))
+    assert sorted(got) == keys
+    for k in keys:
+        a, b = got[k], ref[f"{name}/{k}"]
+        assert a.shape == b.shape, k
+        # the same arithmetic: equal to float rounding (1e-9 of the value, or 1e-9 absolute)
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=k)
+
+
+if __name__ == "__main__":
+    arrays = {}
+    for name, *args in CASES:
+        arrays.update({f"{name}/{k}": v for k, v in online_outputs(*args).items()})
+    np.savez_compressed(REFERENCE, **arrays)
+    print(f"wrote {REFERENCE}: {len(arrays)} arrays")
+
+
+def test_a_failed_sliced_start_up_hands_its_waiting_batches_on(monkeypatch):
+    """A start-up solved in slices fails some pushes after its last batch; the
+    batches pushed meanwhile start the next segment, as when the start-up
+    fails in the push of its last batch (background_units = 0): the same
+    segment left out and the same first causal instant."""
+    from dtrack.backend.tracker import run_online
+    from dtrack.errors import DtrackError, NumericalError
+    site, f, rng = Scenario("V", "paper", 1).build()
+    meas, _, _ = simulate_dopplers(site, f, rng, DopplerSimConfig())
+    keep = meas.t_s <= 10.0
+    meas = DopplerMeasurements(meas.t_s[keep], meas.receiver[keep], meas.doppler_hz[keep])
+    complete = OnlineTracker._complete_startup
+
+    def first_fails(self, init, t_start):
+        calls.append(len(self._backlog))
+        if len(calls) == 1:
+            raise NumericalError("simulated start-up failure")
+        return complete(self, init, t_start)
+
+    monkeypatch.setattr(OnlineTracker, "_complete_startup", first_fails)
+    # and with a gap (a segment's end) while the sliced start-up still runs: its
+    # failure shows when the segment is finished, and the batches before the gap go on
+    gapped = meas.t_s + np.where(meas.t_s > 4.5, 6.0, 0.0)
+    for t_s in (meas.t_s, gapped):
+        out = {}
+        for units in (0, 1000):
+            calls = []
+            cfg = dataclasses.replace(BackendConfig(), background_units=units, estimate_noise=False,
+                                      estimate_motion=False)
+            m = DopplerMeasurements(t_s, meas.receiver, meas.doppler_hz)
+            try:
+                r = run_online(site, batches_from_measurements(m), cfg)
+                got = ([d.span for d in r.dropped], float(r.online.t_s[0]), len(r.segments))
+            except DtrackError as exc:  # every segment failed (the gapped case's first one is short)
+                got = str(exc)
+            out[units] = (got, calls)
+        assert out[0][0] == out[1000][0]
+        assert out[0][1] == [0] * len(out[0][1]) and out[1000][1][0] > 0  # sliced: batches waited
