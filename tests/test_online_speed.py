@@ -30,6 +30,10 @@ from dtrack.types import DopplerMeasurements, batches_from_measurements  # noqa:
 
 REFERENCE = Path(__file__).parent / "data" / "online_before.npz"
 
+#: The outputs that are estimates (positions, velocities, covariances,
+#: protection levels) rather than decisions.
+CONTINUOUS = frozenset({"p", "v", "cov", "hpl", "x_online", "alt_p"}) | {f"hyp{i}_x" for i in range(8)}
+
 #: (name, flight, site, seed, seconds of data, steps whose update fails)
 CASES = (("V0", "V", "paper", 0, 12.0, ()),
          ("L3_fail", "L", "paper", 3, 9.0, (40, 41, 90)),
@@ -80,11 +84,23 @@ def test_online_outputs_equal_the_code_before(case):
     got = online_outputs(*args, idle=name == "V0")
     keys = sorted(k[len(name) + 1:] for k in ref.files if k.startswith(name + "/"))
     assert sorted(got) == keys
+    # The smallest position sigma the old code emitted on this case, m.
+    sigma_min_m = float(np.sqrt(np.nanmin(np.diagonal(ref[f"{name}/cov"], axis1=1, axis2=2))))
     for k in keys:
         a, b = got[k], ref[f"{name}/{k}"]
         assert a.shape == b.shape, k
-        # the same arithmetic: equal to float rounding (1e-9 of the value, or 1e-9 absolute)
-        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=k)
+        if k in CONTINUOUS:
+            # The batch solves inside (start-up, re-checks) now factor a band
+            # instead of a sparse LU (dtrack/backend/banded.py): the same
+            # arithmetic in another order, so an LM run may stop one rounding
+            # step apart at its tolerance.  The estimates then agree to a
+            # thousandth of the smallest emitted sigma (measured: 3e-4 of it
+            # at most, on the 3-D case), their covariances to 1e-3.
+            np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-3 * sigma_min_m, err_msg=k)
+        else:
+            # Decisions and logs (work units, rebuilds, hypotheses' times and
+            # weights): equal to float rounding.
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=k)
 
 
 if __name__ == "__main__":
