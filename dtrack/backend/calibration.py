@@ -238,7 +238,7 @@ def row_leverages(problem: Problem, x, priors=()) -> tuple[np.ndarray, np.ndarra
             rows = rows_of_block.get(i)
             if rows:
                 M = Ap[rows][:, i * size:(i + 1) * size].toarray()
-                lev[rows] = np.einsum("ij,jk,ik->i", M, cov, M)
+                lev[rows] = ((M @ cov) * M).sum(axis=1)   # diag(M cov M^T)
 
         block_tridiagonal_marginals(lambda i: row(i)[:, i * size:(i + 1) * size].toarray(),
                                     lambda i: row(i)[:, (i + 1) * size:(i + 2) * size].toarray(),
