@@ -141,11 +141,6 @@ class Columns:
         return self.n
 
 
-#: Wall time a push spends, about, on a start-up solved in slices and on the
-#: batches that waited for it (:meth:`OnlineTracker._work_pending`), s.
-CATCH_UP_S = 0.015
-
-
 class OnlineTracker:
     """Fixed-lag smoothing instant by instant (see the module doc).
 
@@ -289,7 +284,7 @@ class OnlineTracker:
 
         The initialiser's solve re-solves the whole buffer, far more than one
         step may take: with ``config.background_units > 0`` (and not
-        ``whole``) it runs as a generator of work, for about ``CATCH_UP_S``
+        ``whole``) it runs as a generator of work, for about ``config.startup_slice_s``
         per push (:meth:`_work_pending`); the batches that arrive meanwhile
         wait in order and are stepped once it is done.  The start-up solves
         the same buffer and every batch is stepped in the same order either
@@ -517,7 +512,7 @@ class OnlineTracker:
     def _push(self, batch: MeasurementBatch):
         if self.pending:
             self._backlog.append(batch)
-            self._work_pending(CATCH_UP_S, min_steps=1)
+            self._work_pending(self.config.startup_slice_s, min_steps=1)
             return
         if self.init is None:
             self._note_span(batch)
@@ -536,12 +531,12 @@ class OnlineTracker:
         return self._startup is not None or bool(self._backlog)
 
     def catch_up(self, budget_s: float | None = None) -> bool:
-        """Work on what is pending for about ``budget_s`` (default ``CATCH_UP_S``),
+        """Work on what is pending for about ``budget_s`` (default ``config.startup_slice_s``),
         without a new batch: a live consumer calls it while no batch arrives.
         Returns :attr:`pending`."""
         t_push = time.perf_counter()
         try:
-            self._work_pending(CATCH_UP_S if budget_s is None else budget_s, min_steps=0)
+            self._work_pending(self.config.startup_slice_s if budget_s is None else budget_s, min_steps=0)
         finally:
             self.elapsed_s += time.perf_counter() - t_push
         return self.pending
@@ -553,7 +548,7 @@ class OnlineTracker:
         The start-up advances a quarter of ``config.background_units`` at a
         time; once it is done the oldest waiting batches are stepped while the
         time lasts (a push steps at least one, so the queue shrinks as soon
-        as a step takes less than ``CATCH_UP_S``; :meth:`finish` steps what
+        as a step takes less than ``config.startup_slice_s``; :meth:`finish` steps what
         still waits).  Time decides only *when* things happen: the start-up's
         solution does not depend on its slicing, and each batch is stepped in
         order with its own budget of background work, so the track is the
