@@ -6,11 +6,7 @@ into ``summary.json`` when a case has truth.csv; the suite
 :func:`causal_scores`; the plots and the front-end checks compare Dopplers
 with :func:`true_window_mean_doppler_hz`.
 
-The true Doppler of a window is the chord of the true path length over it
-(:func:`dtrack.geometry.window_mean_doppler_hz`), the true path being the
-cubic spline through truth.csv (:meth:`dtrack.types.Truth.spline`), the same
-interpolation the bound (:func:`dtrack.backend.bound.true_states`) and the
-position errors (:func:`dtrack.evaluate.metrics.position_errors_m`) use.
+The true Doppler of a window is defined in :mod:`dtrack.evaluate.truth_doppler`.
 """
 
 from __future__ import annotations
@@ -20,56 +16,11 @@ from scipy.stats import chi2
 
 from dtrack.backend.bound import Bound, cramer_rao_bound
 from dtrack.backend.noise import overlap_factor
-from dtrack.geometry import (bistatic_doppler_hz, lift_planar, lift_planar_velocity,
-                             window_mean_doppler_hz)
 from dtrack.evaluate.metrics import (bound_error_quantile_m, chi2_band, error_quantile_m, nees,
                                      position_errors_m, rmse_m, truth_at)
+# re-exported: the scoring's callers find them here
+from dtrack.evaluate.truth_doppler import true_window_mean_doppler_hz, truth_covers_windows  # noqa: F401
 from dtrack.types import Track, Truth
-
-
-def true_window_mean_doppler_hz(site, truth: Truth, t_s, receiver_index, window_s: float) -> np.ndarray:
-    """The noise-free Doppler of each window according to the truth (module doc).
-
-    Parameters
-    ----------
-    site : Site
-    truth : Truth
-        2-D truth is lifted to the site's ``target_altitude_m`` (0 when the
-        site has none); 3-D truth is used as it is.
-    t_s : array_like, shape (m,)
-        Window centres, s; the windows must lie inside the truth's span.
-    receiver_index : array_like of int, shape (m,) or int
-        Index into ``site.receivers`` of each window's receiver.
-    window_s : float
-        0 gives the instantaneous Doppler (the spline's derivative as velocity).
-
-    Returns
-    -------
-    ndarray, shape (m,), Hz
-    """
-    spline = truth.spline()
-    t = np.asarray(t_s, dtype=float)
-    altitude_m = site.target_altitude_m or 0.0
-
-    def position(tt):
-        p = spline(tt)
-        return p if p.shape[-1] == 3 else lift_planar(p, altitude_m)
-
-    arrays = site.receiver_arrays()
-    i = np.asarray(receiver_index, dtype=int)
-    tx, rx, lam = arrays.illuminator_m[i], arrays.receiver_m[i], arrays.wavelength_m[i]
-    if window_s > 0:
-        half = window_s / 2
-        return window_mean_doppler_hz(position(t - half), position(t + half), tx, rx, lam, window_s)
-    v = spline(t, 1)
-    return bistatic_doppler_hz(position(t), v if v.shape[-1] == 3 else lift_planar_velocity(v), tx, rx, lam)
-
-
-def truth_covers_windows(truth: Truth, t_s, window_s: float, tol_s: float = 1e-6) -> np.ndarray:
-    """Which windows centred at ``t_s`` lie inside the truth's time span."""
-    t = np.asarray(t_s, dtype=float)
-    half = window_s / 2
-    return (t - half >= truth.t_s[0] - tol_s) & (t + half <= truth.t_s[-1] + tol_s)
 
 
 def causal_scores(track: Track, truth: Truth, bound: Bound, t_start_s: float, after_s: float) -> dict:

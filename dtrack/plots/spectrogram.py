@@ -150,8 +150,7 @@ def write_spectrograms(out_dir, capture_dir, result, window_s, protected=(), ass
         spec = result.spectrogram[rid]
         td = None
         if truth is not None and len(spec.t_s):
-            # the scoring (and its SciPy statistics) only when there is a truth to draw
-            from dtrack.evaluate.scoring import true_window_mean_doppler_hz, truth_covers_windows
+            from dtrack.evaluate.truth_doppler import true_window_mean_doppler_hz, truth_covers_windows
             t = spec.t_s[truth_covers_windows(truth, spec.t_s, window_s, tol_s=0.0)]
             td = (t, true_window_mean_doppler_hz(site, truth, t, np.full(len(t), i), window_s))
         name = f"spectrogram_{safe_name(rid, taken)}.png"
