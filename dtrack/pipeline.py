@@ -334,6 +334,8 @@ def _track_multi(case: Path, where: Path, outputs: OutputSet, site, detections, 
     if not info.get("primary_decided", True):
         why.append("which mover is the drone is not decided by the data: the height evidence (log-likelihood "
                    "ratio air vs ground) does not single one out by the required margin")
+    why.extend(f"the drone's detections tracked alone by the single-target tracker: {w}"
+               for w in info.get("primary_integrity", []))
     span = target["t_last_s"] - target["t_first_s"]
     if span < config.min_trust_span_s:
         why.append(f"too short a track: {span:.1f} s, fewer than {config.min_trust_span_s:g} s")

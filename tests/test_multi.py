@@ -202,6 +202,26 @@ def test_joint_assignment_follows_the_trajectories_not_the_strongest_echo():
     assert sorted(owner.tolist()) == [-1, 0]
 
 
+def test_primary_integrity_names_the_receivers_of_a_slow_misfit():
+    """Issue 10's overconfidence (an IQ walker-car capture, seed 4: the drone's track 60 m off,
+    its chi-square passed, trusted): the primary's detections fitted by a wrong trajectory with
+    slow residuals.  The drone's own detections tracked alone by the single-target tracker raise
+    no doubt; the same rows with a slow 6 Hz misfit at one receiver (period 6 s) make its
+    integrity checks name that receiver: residuals slower than the windows' overlap explains."""
+    from dtrack.backend.multi import MultiConfig, MultiTracker
+    site, movers, rng = make_scene("drone", 1, layout="four-receivers", duration_s=10.0)
+    det, _ = simulate_detections(site, movers, rng, 10.0)
+    mt = MultiTracker(site, det, BackendConfig(mode="batch", noise_model="estimated"), MultiConfig())
+    res = mt.run()
+    assert res.info["primary_integrity"] == []
+    j = [m.target for m in mt.movers].index(res.tracks.primary)
+    rows = np.flatnonzero(mt.owner == j)
+    first = rows[det.receiver[rows] == site.receiver_ids[0]]
+    det.doppler_hz[first] += 6.0 * np.sin(2 * np.pi * det.t_s[first] / 6.0)
+    doubts = mt.integrity(j)
+    assert any(d.startswith(f"receiver {site.receiver_ids[0]}:") and "residuals are slow" in d for d in doubts)
+
+
 # ------------------------------------------------------------------- figures
 
 def _axes_box(rgb, colour):

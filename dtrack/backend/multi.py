@@ -482,6 +482,33 @@ class MultiTracker:
             out.append(new)
         self.movers = out
 
+    # ---------------------------------------------------------- integrity
+    def integrity(self, j: int) -> list[str]:
+        """The single-target tracker's doubts about mover ``j``: its detections tracked alone.
+
+        The mover's trajectory passed its own chi-square test, but the test of
+        the sum of squares does not see a wrong minimum that fits the Dopplers
+        within their noise with slow, correlated residuals, nor a mirror
+        trajectory, nor a track outside the receivers' region.  The detections
+        assigned to it are tracked afresh by the single-target batch tracker
+        (:func:`dtrack.backend.tracker.run_batch`: global initialiser, every
+        minimum continued, the noise estimated per receiver where the noise
+        model says so) at the mover's height, and its integrity checks
+        (:meth:`dtrack.backend.tracker.TrackerResult.trust`: chi-square,
+        outliers, unresolved mirror, region, calibration) are the reasons
+        returned (empty: none).  The multi-target path must not stand behind
+        a drone's track that the single-target path on the same Dopplers would
+        not stand behind.
+        """
+        mv = self.movers[j]
+        rows = np.flatnonzero(self.owner == j)
+        cfg = replace(self.config, init_margin_m=self.multi.birth_margin_m)
+        try:
+            alone = run_batch(_site_at(self.site, mv.altitude_m), self.measurements(rows), cfg, step_s=self.step_s)
+        except DtrackError as e:
+            return [f"its detections cannot be tracked alone by the single-target tracker ({e})"]
+        return alone.trust(cfg)[1]
+
     # --------------------------------------------------------------- run
     def run(self) -> MultiResult:
         t0 = time.perf_counter()
@@ -522,8 +549,11 @@ class MultiTracker:
                 **mv.evidence})
         primary, reason = choose_primary(targets, self.dim, self.site)
         decided = primary_decided(targets, primary, self.multi.primary_min_llr) if self.dim == 2 else True
+        j_primary = next((j for j, mv in enumerate(self.movers) if mv.target == primary), None)
+        integrity = self.integrity(j_primary) if j_primary is not None else []
         owner_ids = np.array([self.movers[o].target if o >= 0 else -1 for o in self.owner], dtype=int)
         info = {"targets": targets, "primary": primary, "primary_reason": reason, "primary_decided": decided,
+                "primary_integrity": integrity,
                 "births": self.births,
                 "false_alarms": int((self.owner < 0).sum()), "detections": int(len(self.det)),
                 "clutter_density_per_hz": self.clutter_density(), "timings_s": timings,
