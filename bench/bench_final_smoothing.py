@@ -93,11 +93,14 @@ def child(args):
         pr, x, calib = calibration_step(problem, sol.x, config)
         t2 = time.perf_counter()
     with PeakRss() as p3:
-        pr, final, _ = reject_outliers(site, meas, pr, x, config, calib)
+        pr, final, n_rejected = reject_outliers(site, meas, pr, x, config, calib)
         t3 = time.perf_counter()
     out.update({"lm_s": t1 - t0, "calibration_s": t2 - t1, "covariance_and_rejection_s": t3 - t2,
                 "total_s": t3 - t0, "peak_lm_mb": p1.peak - before, "peak_calibration_mb": p2.peak - before,
                 "peak_covariance_mb": p3.peak - before, "covariance_s": final.covariance_s})
+    out.update({"rejected": n_rejected, "noise_hz": calib.noise_hz.tolist(),
+                "effective_count": calib.effective_count.tolist(), "accel_psd_m2ps3": calib.accel_psd_m2ps3,
+                "rounds": calib.rounds})
     np.savez(args.save, x=final.solution.x, cov=final.covariance)
     print("RESULT " + json.dumps(out))
 
@@ -150,6 +153,11 @@ def main(argv=None):
                 dx = np.abs(za["x"] - zb["x"]).max(axis=0) / np.median(sig, axis=0)
                 dcov = np.abs(za["cov"] - zb["cov"]).max() / np.abs(zb["cov"]).max()
                 peak = lambda r: max(r["peak_lm_mb"], r["peak_calibration_mb"], r["peak_covariance_mb"])
+                calib = lambda r: np.r_[r.get("noise_hz", []), r.get("effective_count", []),
+                                        r.get("accel_psd_m2ps3", np.nan)]
+                dcal = np.abs(calib(a) / calib(b) - 1.0).max() if len(calib(a)) == len(calib(b)) else np.nan
+                print(f"      calibration (noise, tau, q) differs by at most {dcal:.2e} (relative), rounds "
+                      f"{a.get('rounds')} vs {b.get('rounds')}; rejected {a.get('rejected')} vs {b.get('rejected')}")
                 print(f"      ratio code / baseline: total {a['total_s'] / b['total_s']:.2f}x, peak "
                       f"{peak(a):.0f} MB vs {peak(b):.0f} MB; states differ by at most {dx.max():.2e} median "
                       f"sigmas, covariances by {dcov:.2e} of their largest entry")

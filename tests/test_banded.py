@@ -84,6 +84,26 @@ def test_singular_information_says_where():
         BandedInformation.from_jacobian(sp.csr_matrix(C)).cholesky()
 
 
+@pytest.mark.parametrize("n,u,block", [(150, 17, None), (61, 5, 1), (40, 39, 7), (97, 11, 200)])
+def test_leverages_equal_the_dense_quadratic_forms(n, u, block):
+    """``diag(A H^{-1} A^T)`` from the sweep against the dense inverse: rows of any width up
+    to the band (a weak diagonal of single entries, rows at both ends), an empty row, steps
+    of one index, steps longer than the track; they sum to the columns' count."""
+    rng = np.random.default_rng([n, u, 7])
+    A = _banded_jacobian(rng, n, u, nnz=u + 1)
+    A = sp.vstack([A, sp.csr_matrix((1, n))]).tocsr()  # an empty row
+    A = A[rng.permutation(A.shape[0])]  # rows in no particular order
+    dense = A.toarray()
+    ref = np.einsum("ij,jk,ik->i", dense, np.linalg.inv(dense.T @ dense), dense)
+    chol = BandedInformation.from_jacobian(A).cholesky()
+    lev = chol.leverages(A, block)
+    np.testing.assert_allclose(lev, ref, rtol=1e-8, atol=1e-12)
+    assert lev.sum() == pytest.approx(n, rel=1e-9)
+    outside = sp.csr_matrix(([1.0, 1.0], ([0, 0], [0, chol.u + 1])), shape=(1, n + 1))
+    with pytest.raises(ValueError):
+        chol.leverages(outside)
+
+
 @pytest.mark.parametrize("widening", [False, True])
 def test_block_tridiagonal_marginals_equal_the_dense_inverse(widening):
     """Blocks wider than the band (as the leverages' tilings give them): the diagonal blocks

@@ -45,8 +45,10 @@ matrix and its application to short circuit study", PICA 1973.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import re
+import threading
 
 import numpy as np
 import scipy.linalg as sla
@@ -60,8 +62,10 @@ SINGULAR_PIVOT = 1e-7
 
 
 _controller = None
+_held = threading.local()  # how deep this thread is inside one_blas_thread
 
 
+@contextlib.contextmanager
 def one_blas_thread():
     """A context in which BLAS and LAPACK run on one thread.
 
@@ -74,12 +78,27 @@ def one_blas_thread():
     has an earlier measurement).  One ``threadpoolctl`` controller, made at
     the first use (NumPy's and SciPy's OpenBLAS are loaded by then), makes
     entering it cheap (about 40 us; a fresh ``threadpool_limits`` looks the
-    libraries up again, about 1-2 ms).
+    libraries up again, about 1-2 ms); inside it, entering it again costs
+    nothing (the sweeps enter it per window: 80 us each was a third of a
+    long flight's leverage sweep).
     """
     global _controller
+    depth = getattr(_held, "depth", 0)
+    if depth:
+        _held.depth = depth + 1
+        try:
+            yield
+        finally:
+            _held.depth = depth
+        return
     if _controller is None:
         _controller = ThreadpoolController()
-    return _controller.limit(limits=1, user_api="blas")
+    with _controller.limit(limits=1, user_api="blas"):
+        _held.depth = 1
+        try:
+            yield
+        finally:
+            _held.depth = 0
 
 
 def single_threaded_blas(fn):
@@ -113,15 +132,63 @@ class SingularInformation(np.linalg.LinAlgError):
 
 def bandwidth(A) -> int:
     """``u``: the largest column distance within one row of the sparse ``A`` (module doc)."""
-    A = sp.csr_matrix(A)
-    lengths = np.diff(A.indptr)
-    rows = np.flatnonzero(lengths)
-    if not len(rows):
-        return 0
-    starts = A.indptr[rows]
-    lo = np.minimum.reduceat(A.indices, starts)
-    hi = np.maximum.reduceat(A.indices, starts)
-    return int((hi - lo).max())
+    rows = _SortedRows(A)
+    return int((rows.last - rows.first).max(initial=0))
+
+
+class _SortedRows:
+    """The nonempty rows of a sparse matrix in the order of their first column.
+
+    The band's sums and the leverages' sweep read the rows a stretch of
+    columns at a time; this gives each stretch's rows and where their
+    entries lie in the CSR arrays (no copy of the matrix).
+
+    Attributes
+    ----------
+    A : scipy.sparse.csr_matrix
+        Canonical (each entry once).
+    rows : ndarray of int
+        The nonempty rows, by first column (stable).
+    first, last : ndarray of int
+        Their first and last columns.
+    """
+
+    def __init__(self, A):
+        A = sp.csr_matrix(A)
+        A.sum_duplicates()
+        self.A = A
+        self.lengths = np.diff(A.indptr)
+        full = np.flatnonzero(self.lengths)
+        starts = A.indptr[full]
+        first = np.minimum.reduceat(A.indices, starts) if len(full) else np.zeros(0, dtype=int)
+        last = np.maximum.reduceat(A.indices, starts) if len(full) else np.zeros(0, dtype=int)
+        order = np.argsort(first, kind="stable")
+        self.rows, self.first, self.last = full[order], first[order], last[order]
+
+    def entries(self, lo: int, hi: int):
+        """The entries of sorted rows ``lo:hi``.
+
+        Returns
+        -------
+        rows : ndarray, shape (r,)
+            Their indices in ``A``.
+        local : ndarray, shape (e,)
+            Each entry's row among them (0 .. r - 1).
+        position : ndarray, shape (e,)
+            Its place within its row (0 .. nnz of the row - 1).
+        at : ndarray, shape (e,)
+            Its index in ``A.indices`` and ``A.data``.
+        """
+        rows = self.rows[lo:hi]
+        s0, ln = self.A.indptr[rows], self.lengths[rows]
+        begin = np.cumsum(ln) - ln
+        position = np.arange(int(ln.sum())) - np.repeat(begin, ln)
+        return rows, np.repeat(np.arange(len(rows)), ln), position, np.repeat(s0, ln) + position
+
+
+#: Row pairs summed into the band at a time (:meth:`BandedInformation.from_jacobian`):
+#: about 10 MB of temporaries.
+_CHUNK_PAIRS = 1 << 18
 
 
 class BandedInformation:
@@ -140,22 +207,45 @@ class BandedInformation:
 
     @classmethod
     def from_jacobian(cls, A, n: int | None = None) -> "BandedInformation":
-        """The normal matrix of the sparse Jacobian ``A`` (its first ``n`` columns:
-        all by default), summed into the band over chunks of rows, so no copy of
-        ``A`` and no sparse ``H`` of the whole track is made."""
+        r"""The normal matrix of the sparse Jacobian ``A`` (its first ``n`` columns:
+        all by default), summed into the band a stretch of rows at a time.
+
+        Each row ``a`` adds ``a_i a_j`` to ``H_ij`` for every pair ``i <= j``
+        of its entries; a stretch of rows (by first column) reaches a
+        stretch of columns, whose part of the band is summed by one
+        ``bincount`` over the pairs' places in the band's storage, so no
+        copy of ``A`` and no sparse ``H`` of the whole track is made (a
+        sparse ``A_c^T A_c`` per chunk, its duplicates summed, was most of
+        a long flight's linearisation).
+        """
         A = sp.csr_matrix(A)
         n = A.shape[1] if n is None else int(n)
-        u = bandwidth(A[:, :n] if n < A.shape[1] else A)
-        ab = np.zeros((u + 1, n), order="F")  # LAPACK's layout: no hidden copy in the factorisation
-        for r0 in range(0, A.shape[0], _CHUNK_ROWS):
-            part = A[r0:r0 + _CHUNK_ROWS]
-            if n < A.shape[1]:
-                part = part[:, :n]
-            Hc = (part.T @ part).tocoo()
-            Hc.sum_duplicates()
-            upper = Hc.row <= Hc.col
-            # (each (i, j) once per chunk, so a plain fancy-index sum adds every entry)
-            ab[u + Hc.row[upper] - Hc.col[upper], Hc.col[upper]] += Hc.data[upper]
+        if n < A.shape[1]:
+            A = A[:, :n]  # (free clock offsets' columns: short tracks)
+        rows = _SortedRows(A)
+        A = rows.A
+        u = int((rows.last - rows.first).max(initial=0))
+        w = u + 1
+        ab = np.zeros((w, n), order="F")  # LAPACK's layout: no hidden copy in the factorisation
+        flat_ab = ab.reshape(-1, order="F")  # a view: entry (u + i - j, j) at u + i - j + j w
+        width = int(rows.lengths.max(initial=0))
+        ia, ib = np.triu_indices(width)
+        step = max(1, min(_CHUNK_ROWS, _CHUNK_PAIRS // max(1, len(ia))))
+        for lo in range(0, len(rows.rows), step):
+            hi = min(lo + step, len(rows.rows))
+            _, local, position, at = rows.entries(lo, hi)
+            k = int(position.max()) + 1
+            cols = np.repeat(rows.first[lo:hi, None], k, axis=1)  # padding: weight 0 at a valid column
+            vals = np.zeros((hi - lo, k))
+            cols[local, position] = A.indices[at]
+            vals[local, position] = A.data[at]
+            pa, pb = np.triu_indices(k)
+            ci, cj = cols[:, pa], cols[:, pb]
+            i, j = np.minimum(ci, cj), np.maximum(ci, cj)
+            c0, c1 = int(rows.first[lo]), int(j.max()) + 1
+            place = (u + i - j) + (j - c0) * w
+            flat_ab[c0 * w:c1 * w] += np.bincount(place.ravel(), (vals[:, pa] * vals[:, pb]).ravel(),
+                                                  minlength=(c1 - c0) * w)
         return cls(ab)
 
     def diagonal(self) -> np.ndarray:
@@ -304,6 +394,71 @@ class BandedCholesky:
             window = new
             s = self.scale[i0:j1]
             yield i0, c, window * s[:, None] * s[None, :]
+
+    def leverages(self, A, block: int | None = None) -> np.ndarray:
+        r"""``h_i = a_i^T H^{-1} a_i`` for every row ``a_i`` of the sparse ``A``, in one sweep.
+
+        A row whose columns lie within ``u + 1`` consecutive indices (every
+        row of the ``A`` whose ``H = A^T A`` this factors, by the definition
+        of ``u``) lies inside the window of the step holding its first
+        column, ``[i_0, i_1 + u)``; with ``a_i``'s entries ``v`` at columns
+        ``c`` (``k`` of them) and the window ``W``
+
+        .. math::
+
+            h_i = \sum_{a, b} v_a W_{c_a c_b} v_b
+
+        from the ``k x k`` entries of the window gathered per row (a dense
+        ``M W M^T`` over the window's width did 20 times the work: the rows
+        hold 4 entries in 85 columns).  Memory: one window and the step's
+        rows; no copy of ``A`` or of the band.  Time: O(n u^2) for the sweep
+        plus O(nnz k) for the rows.
+
+        Parameters
+        ----------
+        A : scipy.sparse matrix, shape (rows, >= n)
+            Only its first ``n`` columns are read (a row reaching further is
+            an error).
+        block : int, optional
+            Rows of the sweep per step (``u + 1`` rounded up to a multiple
+            of 4 by default).
+
+        Returns
+        -------
+        ndarray, shape (rows,)
+            0 for an empty row.
+
+        Raises
+        ------
+        ValueError
+            A row spans more than ``u + 1`` columns or reaches past ``n``.
+        """
+        sorted_rows = _SortedRows(A)
+        A = sorted_rows.A
+        lev = np.zeros(A.shape[0])
+        if not len(sorted_rows.rows):
+            return lev
+        n, u = self.n, self.u
+        if int((sorted_rows.last - sorted_rows.first).max()) > u or int(sorted_rows.last.max()) >= n:
+            raise ValueError("leverages: a row of A reaches outside the band of its information")
+        block = 4 * -(-(u + 1) // 4) if block is None else max(1, int(block))
+        # the sorted rows of each step: [bounds[i], bounds[i + 1]) for the step at i block
+        bounds = np.searchsorted(sorted_rows.first, np.arange(0, n + block, block))
+        with one_blas_thread():
+            for start, c, sigma in self.windows(block):
+                lo, hi = bounds[start // block], bounds[start // block + 1]
+                if lo == hi:
+                    continue
+                rows, local, position, at = sorted_rows.entries(lo, hi)
+                # each row's entries padded to the longest (weight 0 at the window's first index)
+                k = int(position.max()) + 1
+                cols = np.zeros((len(rows), k), dtype=np.intp)
+                vals = np.zeros((len(rows), k))
+                cols[local, position] = A.indices[at] - start
+                vals[local, position] = A.data[at]
+                W = sigma[cols[:, :, None], cols[:, None, :]]  # each row's k x k of the window
+                lev[rows] = (np.einsum("rab,rb->ra", W, vals) * vals).sum(axis=1)
+        return lev
 
     def diagonal_blocks(self, size: int, blocks=None) -> np.ndarray:
         """Diagonal blocks ``H^{-1}[k size:(k + 1) size]`` (all ``n // size`` by default).

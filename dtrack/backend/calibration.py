@@ -73,9 +73,9 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
-import scipy.sparse as sp
 
-from dtrack.backend.batch import block_tridiagonal_marginals, levenberg_marquardt
+from dtrack.backend.banded import BandedInformation
+from dtrack.backend.batch import levenberg_marquardt
 from dtrack.backend.graph import Problem
 from dtrack.backend.models import ConstantVelocity, MIN_STEP_S
 from dtrack.backend.noise import overlap_factor
@@ -176,13 +176,13 @@ def row_leverages(problem: Problem, x, priors=()) -> tuple[np.ndarray, np.ndarra
     """Leverage ``h_i = a_i^T H^{-1} a_i`` of every whitened row at ``x``.
 
     Rows as :meth:`Problem.linearize` stacks them: the Dopplers, then the
-    motion links (``2 d`` rows each), then the priors.  Every row reaches
-    states at most ``span`` apart (a window's length in steps), so the
-    joint covariance of its states lies inside one diagonal super-block of
-    ``2 span`` states in one of two tilings offset by ``span``; each tiling's
-    super-blocks come from one block-tridiagonal sweep
-    (:func:`~dtrack.backend.batch.block_tridiagonal_marginals`), linear in
-    the track.
+    motion links (``2 d`` rows each), then the priors.  ``H = A^T A`` is
+    banded (:mod:`dtrack.backend.banded`) and every row lies within its
+    band, so each row's leverage is read off the window of ``H^{-1}`` that
+    the Takahashi sweep of the banded Cholesky holds when it passes the
+    row's first column (:meth:`~dtrack.backend.banded.BandedCholesky.leverages`):
+    linear in the track, with the band and one window in memory (no copy
+    of ``A``, no sparse ``H``).
 
     Returns
     -------
@@ -193,57 +193,16 @@ def row_leverages(problem: Problem, x, priors=()) -> tuple[np.ndarray, np.ndarra
     Raises
     ------
     numpy.linalg.LinAlgError
-        ``H`` is not positive definite.
+        ``H`` is not positive definite (to working precision).
+    ValueError
+        The problem has free clock offsets (their columns couple every
+        state; the calibration runs without them).
     """
+    if problem.n_clock:
+        raise ValueError("row_leverages: a problem with free clock offsets is not banded")
     A, b, _ = problem.linearize(x, priors)
-    A = A.tocsr()
-    s, n = problem.state_size, problem.n_states
-    nrows = A.shape[0]
-    row_of = np.repeat(np.arange(nrows), np.diff(A.indptr))
-    state = A.indices // s
-    lo = np.full(nrows, n, dtype=int)
-    hi = np.zeros(nrows, dtype=int)
-    np.minimum.at(lo, row_of, state)
-    np.maximum.at(hi, row_of, state)
-    empty = lo > hi
-    lo[empty], hi[empty] = 0, 0
-    span = max(1, int((hi - lo).max()) if nrows else 1)
-    block = 2 * span
-    size = block * s
-    H = (A.T @ A).tocsr()
-    lev = np.full(nrows, np.nan)
-    lev[empty] = 0.0
-    for offset in (0, span):
-        first, last = (lo + offset) // block, (hi + offset) // block
-        todo = np.isnan(lev) & (first == last)
-        if not todo.any():
-            continue
-        nb = -(-(offset + n) // block)
-        after = nb * block - offset - n
-        parts = [m for m in (sp.identity(offset * s), H, sp.identity(after * s)) if m.shape[0]]
-        Hp = sp.block_diag(parts, format="csr") if len(parts) > 1 else H
-        Ap = sp.hstack([m for m in (sp.csr_matrix((nrows, offset * s)), A,
-                                    sp.csr_matrix((nrows, after * s))) if m.shape[1]], format="csr")
-        rows_of_block = {}
-        for r in np.flatnonzero(todo):
-            rows_of_block.setdefault(int(first[r]), []).append(r)
-        cache = {}
-
-        def row(i):
-            if cache.get("i") != i:
-                cache["i"], cache["rows"] = i, Hp[i * size:(i + 1) * size]
-            return cache["rows"]
-
-        def keep(i, cov):
-            rows = rows_of_block.get(i)
-            if rows:
-                M = Ap[rows][:, i * size:(i + 1) * size].toarray()
-                lev[rows] = ((M @ cov) * M).sum(axis=1)   # diag(M cov M^T)
-
-        block_tridiagonal_marginals(lambda i: row(i)[:, i * size:(i + 1) * size].toarray(),
-                                    lambda i: row(i)[:, (i + 1) * size:(i + 2) * size].toarray(),
-                                    nb, keep)
-    return lev, b
+    chol = BandedInformation.from_jacobian(A).cholesky(overwrite=True)
+    return chol.leverages(A), b
 
 
 def effective_count(t_s, residual_hz, max_lag: int | None = None) -> float:

@@ -368,7 +368,12 @@ class Problem:
             rows = np.stack([r0 + rr.ravel()[None, None], r0 + rr.ravel()[None, None]], axis=1)
             cols = np.stack([r0 + cc.ravel()[None, None], r0 + s + cc.ravel()[None, None]], axis=1)
             vals = np.broadcast_to(np.stack([blk0.ravel(), blk1.ravel()])[None, :, None], rows.shape)
-            A = sp.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())), shape=((n - 1) * s, n * s))
+            # the axes do not mix (half the entries of each block are exact zeros): not
+            # storing them halves the motion rows of every linearisation, its normal
+            # matrix and leverages, with the same sums
+            nz = (vals != 0).ravel()
+            A = sp.csr_matrix((vals.ravel()[nz], (rows.ravel()[nz], cols.ravel()[nz])),
+                              shape=((n - 1) * s, n * s))
         else:
             A = sp.csr_matrix((0, n * s))
         self._motion_cache["A"], self._motion_cache["R"] = A, R
