@@ -129,6 +129,29 @@ def test_block_tridiagonal_marginals_equal_the_dense_inverse(widening):
                                atol=1e-12 * np.abs(ref).max())
 
 
+@pytest.mark.parametrize("grid_offsets_s,window_s", [((), 0.5), ((0.0, 0.013, 0.029, 0.041), 0.5), ((), 0.0)])
+def test_problem_information_equals_the_dense_normal_matrix(grid_offsets_s, window_s, monkeypatch):
+    """The Doppler and prior rows summed, the motion links added as a chain of constant
+    blocks (Problem.information) against the dense ``A^T A`` of the same linearisation:
+    windows on the states and off them, instantaneous Dopplers (a band narrower than
+    the links'), a prior, a track of one state."""
+    monkeypatch.setattr(banded, "_CHUNK_PAIRS", 50)  # several stretches of rows
+    s, f, rng = Scenario("L", "four-receivers", 2).build()
+    meas, _, _ = simulate_dopplers(s, f, rng, DopplerSimConfig(grid_offsets_s=grid_offsets_s))
+    meas = meas.select(meas.t_s <= 4.0)
+    pr = build_problem(s, meas, BackendConfig(robust="huber", window_s=window_s))
+    t = pr.grid.t_s
+    x = np.column_stack([f.position_at(t)[:, :2], f.velocity_at(t)[:, :2]])
+    x = x + np.random.default_rng(0).normal(0, [3.0, 3.0, 0.5, 0.5], x.shape)
+    priors = [(3, x[3] + 1.0, np.diag([4.0, 9.0, 1.0, 0.25]))]
+    for problem in (pr, pr.subset(float(pr.grid.t0_s))):
+        xs = x[:problem.n_states]
+        A, _, _ = problem.linearize(xs, priors if problem.n_states > 3 else ())
+        H = (A.T @ A).toarray()
+        np.testing.assert_allclose(problem.information(A).toarray(), H, rtol=1e-12,
+                                   atol=1e-13 * np.abs(H).max())
+
+
 @pytest.mark.parametrize("grid_offsets_s", [(), (0.0, 0.013, 0.029, 0.041)])
 def test_lm_step_equals_the_sparse_lu(grid_offsets_s):
     """On a four-receiver case (aligned, and receivers on their own instant grids: window

@@ -136,6 +136,14 @@ def bandwidth(A) -> int:
     return int((rows.last - rows.first).max(initial=0))
 
 
+def chain_bandwidth(first, interior, last, upper) -> int:
+    """The band a block chain's nonzero entries need (:meth:`BandedInformation.add_chain`)."""
+    b = np.asarray(first).shape[0]
+    i, j = np.indices((b, b))
+    diag = (np.asarray(first) != 0) | (np.asarray(interior) != 0) | (np.asarray(last) != 0)
+    return int(max((j - i)[diag & (j >= i)].max(initial=0), (b + j - i)[np.asarray(upper) != 0].max(initial=0)))
+
+
 class _SortedRows:
     """The nonempty rows of a sparse matrix in the order of their first column.
 
@@ -148,17 +156,19 @@ class _SortedRows:
     A : scipy.sparse.csr_matrix
         Canonical (each entry once).
     rows : ndarray of int
-        The nonempty rows, by first column (stable).
+        The nonempty rows (of ``rows`` when given), by first column (stable).
     first, last : ndarray of int
         Their first and last columns.
     """
 
-    def __init__(self, A):
+    def __init__(self, A, rows=None):
         A = sp.csr_matrix(A)
         A.sum_duplicates()
         self.A = A
         self.lengths = np.diff(A.indptr)
         full = np.flatnonzero(self.lengths)
+        if rows is not None:
+            full = np.intersect1d(full, np.asarray(rows, dtype=np.intp))
         starts = A.indptr[full]
         first = np.minimum.reduceat(A.indices, starts) if len(full) else np.zeros(0, dtype=int)
         last = np.maximum.reduceat(A.indices, starts) if len(full) else np.zeros(0, dtype=int)
@@ -187,8 +197,8 @@ class _SortedRows:
 
 
 #: Row pairs summed into the band at a time (:meth:`BandedInformation.from_jacobian`):
-#: about 10 MB of temporaries.
-_CHUNK_PAIRS = 1 << 18
+#: a few MB of temporaries.
+_CHUNK_PAIRS = 1 << 16
 
 
 class BandedInformation:
@@ -206,9 +216,10 @@ class BandedInformation:
         self.n = ab.shape[1]
 
     @classmethod
-    def from_jacobian(cls, A, n: int | None = None) -> "BandedInformation":
+    def from_jacobian(cls, A, n: int | None = None, rows=None, min_bandwidth: int = 0) -> "BandedInformation":
         r"""The normal matrix of the sparse Jacobian ``A`` (its first ``n`` columns:
-        all by default), summed into the band a stretch of rows at a time.
+        all by default; its ``rows`` only when given), summed into the band a
+        stretch of rows at a time, at least ``min_bandwidth`` wide.
 
         Each row ``a`` adds ``a_i a_j`` to ``H_ij`` for every pair ``i <= j``
         of its entries; a stretch of rows (by first column) reaches a
@@ -222,9 +233,9 @@ class BandedInformation:
         n = A.shape[1] if n is None else int(n)
         if n < A.shape[1]:
             A = A[:, :n]  # (free clock offsets' columns: short tracks)
-        rows = _SortedRows(A)
+        rows = _SortedRows(A, rows)
         A = rows.A
-        u = int((rows.last - rows.first).max(initial=0))
+        u = max(int((rows.last - rows.first).max(initial=0)), int(min_bandwidth))
         w = u + 1
         ab = np.zeros((w, n), order="F")  # LAPACK's layout: no hidden copy in the factorisation
         flat_ab = ab.reshape(-1, order="F")  # a view: entry (u + i - j, j) at u + i - j + j w
@@ -247,6 +258,37 @@ class BandedInformation:
             flat_ab[c0 * w:c1 * w] += np.bincount(place.ravel(), (vals[:, pa] * vals[:, pb]).ravel(),
                                                   minlength=(c1 - c0) * w)
         return cls(ab)
+
+    def add_chain(self, first, interior, last, upper) -> "BandedInformation":
+        r"""Add a block-tridiagonal matrix of constant blocks, in place.
+
+        With blocks of ``b`` indices (``n = N b``): diagonal blocks
+        ``first``, ``interior`` (``N - 2`` times), ``last``, and ``upper`` at
+        every ``(k, k + 1)`` (its transpose below), as the constant-velocity
+        links of a uniform grid give (:meth:`dtrack.backend.graph.Problem.information`).
+
+        Raises
+        ------
+        ValueError
+            A nonzero entry lies outside the band (:func:`chain_bandwidth`).
+        """
+        first, interior, last, upper = (np.asarray(m, dtype=float) for m in (first, interior, last, upper))
+        b = first.shape[0]
+        nb = self.n // b
+        if nb * b != self.n or chain_bandwidth(first, interior, last, upper) > self.u:
+            raise ValueError("add_chain: the blocks do not fit the band")
+        if nb < 2:
+            return self  # one block: no link
+        u = self.u
+        for i in range(b):
+            for j in range(i, b):
+                vals = np.full(nb, interior[i, j])
+                vals[0], vals[-1] = first[i, j], last[i, j]
+                self.ab[u + i - j, j::b] += vals
+            for j in range(b):
+                if upper[i, j] != 0:
+                    self.ab[u + i - j - b, b + j::b] += upper[i, j]
+        return self
 
     def diagonal(self) -> np.ndarray:
         return self.ab[self.u].copy()

@@ -112,7 +112,7 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):
-        system = _NormalEquations(A, problem.n_clock)
+        system = _NormalEquations(A, problem)
         g = A.T @ b
         del A  # (the system holds it)
         diag = system.diagonal() + 1e-9
@@ -150,22 +150,23 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
 class _NormalEquations:
     """``H = A^T A`` of one linearisation and its damped solves.
 
-    Without free clock offsets ``H`` is banded (:mod:`dtrack.backend.banded`:
-    a banded Cholesky, O(n u^2) time).  Each solve factors a band in place
-    and a retry (a larger damping) sums the band from ``A`` again, so one
-    band and ``A`` are all it holds (a copy of the band per trial doubled
-    the peak of a long flight's smoothing).  The offsets' columns couple
-    every state they see, so with them a sparse LU.
+    Without free clock offsets ``H`` is banded (:mod:`dtrack.backend.banded`,
+    :meth:`Problem.information`: a banded Cholesky, O(n u^2) time).  Each
+    solve factors a band in place and a retry (a larger damping) sums the
+    band from ``A`` again, so one band and ``A`` are all it holds (a copy of
+    the band per trial doubled the peak of a long flight's smoothing).  The
+    offsets' columns couple every state they see, so with them a sparse LU.
     """
 
-    def __init__(self, A, n_clock: int):
+    def __init__(self, A, problem: Problem):
         self._A = A
+        self._problem = problem
         self._band = self._H = None
-        if n_clock:
+        if problem.n_clock:
             self._H = (A.T @ A).tocsc()
             self._diagonal = self._H.diagonal()
         else:
-            self._band = BandedInformation.from_jacobian(A)
+            self._band = problem.information(A)
             self._diagonal = self._band.diagonal()
 
     def diagonal(self) -> np.ndarray:
@@ -175,7 +176,7 @@ class _NormalEquations:
         """``(H + diag(damping))^{-1} rhs``; raises LinAlgError or RuntimeError when singular."""
         if self._H is not None:
             return spla.splu(self._H + sp.diags(damping, format="csc"), permc_spec="COLAMD").solve(rhs)
-        band = self._band if self._band is not None else BandedInformation.from_jacobian(self._A)
+        band = self._band if self._band is not None else self._problem.information(self._A)
         self._band = None
         return band.solve_damped(damping, rhs, overwrite=True)
 
@@ -370,7 +371,7 @@ def marginal_covariances(problem: Problem, x, *, priors=(), states=None, with_cl
         H_xc = (A[:, :nx].T @ A_c).toarray()
         H_cc = (A_c.T @ A_c).toarray()
         del A_c
-    H = BandedInformation.from_jacobian(A, nx)
+    H = BandedInformation.from_jacobian(A, nx) if nc else problem.information(A)
     del A
     try:
         chol = H.cholesky(overwrite=True)

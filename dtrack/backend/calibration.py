@@ -74,7 +74,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from dtrack.backend.banded import BandedInformation
 from dtrack.backend.batch import levenberg_marquardt
 from dtrack.backend.graph import Problem
 from dtrack.backend.models import ConstantVelocity, MIN_STEP_S
@@ -201,7 +200,7 @@ def row_leverages(problem: Problem, x, priors=()) -> tuple[np.ndarray, np.ndarra
     if problem.n_clock:
         raise ValueError("row_leverages: a problem with free clock offsets is not banded")
     A, b, _ = problem.linearize(x, priors)
-    chol = BandedInformation.from_jacobian(A).cholesky(overwrite=True)
+    chol = problem.information(A).cholesky(overwrite=True)
     return chol.leverages(A), b
 
 

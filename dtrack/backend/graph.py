@@ -46,6 +46,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from dtrack import geometry
+from dtrack.backend.banded import BandedInformation, chain_bandwidth
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.models import (ConstantVelocity, StateGrid, WindowLayout, infer_step_s, instants_s,
                                    layout_windows, make_state_grid, predict_doppler,
@@ -376,8 +377,31 @@ class Problem:
                               shape=((n - 1) * s, n * s))
         else:
             A = sp.csr_matrix((0, n * s))
-        self._motion_cache["A"], self._motion_cache["R"] = A, R
+        self._motion_cache["A"], self._motion_cache["R"], self._motion_cache["blocks"] = A, R, (blk0, blk1)
         return A, R
+
+    def information(self, A) -> BandedInformation:
+        r"""``H = A^T A`` of :meth:`linearize`'s ``A``, banded (no free clock offsets).
+
+        The Doppler and prior rows are summed
+        (:meth:`~dtrack.backend.banded.BandedInformation.from_jacobian`); the
+        motion rows are the same at every linearisation and for every link,
+        ``[B_0 \; B_1]`` on ``x_k, x_{k+1}`` with ``B_0 = -R_q F``,
+        ``B_1 = R_q``, so their part is the chain of blocks
+        ``B_0^T B_0`` (first state), ``B_0^T B_0 + B_1^T B_1``,
+        ``B_1^T B_1`` (last state) and ``B_0^T B_1`` above the diagonal
+        (:meth:`~dtrack.backend.banded.BandedInformation.add_chain`): the
+        motion rows, more than half of the rows, are not summed again.
+        """
+        if self.n_clock:
+            raise ValueError("Problem.information: free clock offsets couple every state (not banded)")
+        m, k = self.n_measurements, max(self.n_states - 1, 0) * self.state_size
+        self._motion_system()
+        B0, B1 = self._motion_cache["blocks"]
+        chain = (B0.T @ B0, B0.T @ B0 + B1.T @ B1, B1.T @ B1, B0.T @ B1)
+        rows = np.r_[np.arange(m), np.arange(m + k, A.shape[0])]
+        info = BandedInformation.from_jacobian(A, rows=rows, min_bandwidth=chain_bandwidth(*chain))
+        return info.add_chain(*chain)
 
     def linearize(self, x, priors=()):
         """Whitened Jacobian, whitened residual and cost at ``x``.
