@@ -84,6 +84,23 @@ def test_singular_information_says_where():
         BandedInformation.from_jacobian(sp.csr_matrix(C)).cholesky()
 
 
+def test_band_of_chosen_rows_equals_their_dense_normal_matrix(monkeypatch):
+    """Rows chosen out of order and with gaps (as Problem.information leaves the motion rows
+    out): the band of just those rows, at the width they need (or a wider one asked for)."""
+    monkeypatch.setattr(banded, "_CHUNK_PAIRS", 40)
+    rng = np.random.default_rng(11)
+    A = _banded_jacobian(rng, 90, 12)
+    chosen = rng.permutation(A.shape[0])[: A.shape[0] // 3]
+    part = A[np.sort(chosen)]
+    info = BandedInformation.from_jacobian(A, rows=chosen)
+    assert info.u == bandwidth(part)
+    H = (part.T @ part).toarray()
+    np.testing.assert_allclose(info.toarray(), H, rtol=1e-13, atol=1e-13 * np.abs(H).max())
+    wide = BandedInformation.from_jacobian(A, rows=chosen, min_bandwidth=30)
+    assert wide.u == 30
+    np.testing.assert_allclose(wide.toarray(), H, rtol=1e-13, atol=1e-13 * np.abs(H).max())
+
+
 @pytest.mark.parametrize("n,u,block", [(150, 17, None), (61, 5, 1), (40, 39, 7), (97, 11, 200)])
 def test_leverages_equal_the_dense_quadratic_forms(n, u, block):
     """``diag(A H^{-1} A^T)`` from the sweep against the dense inverse: rows of any width up

@@ -167,11 +167,12 @@ class _SortedRows:
         self.A = A
         self.lengths = np.diff(A.indptr)
         full = np.flatnonzero(self.lengths)
-        if rows is not None:
-            full = np.intersect1d(full, np.asarray(rows, dtype=np.intp))
-        starts = A.indptr[full]
+        starts = A.indptr[full]  # (each row's entries run to the next nonempty row's start)
         first = np.minimum.reduceat(A.indices, starts) if len(full) else np.zeros(0, dtype=int)
         last = np.maximum.reduceat(A.indices, starts) if len(full) else np.zeros(0, dtype=int)
+        if rows is not None:
+            chosen = np.isin(full, np.asarray(rows, dtype=np.intp))
+            full, first, last = full[chosen], first[chosen], last[chosen]
         order = np.argsort(first, kind="stable")
         self.rows, self.first, self.last = full[order], first[order], last[order]
 
