@@ -376,7 +376,13 @@ class BandedCholesky:
             return s * sla.cho_solve_banded((self.cb, False), s * rhs, check_finite=False)
 
     def _dense_rows(self, i0: int, i1: int, j1: int) -> np.ndarray:
-        """Dense ``U[i0:i1, i0:j1]`` read from the band."""
+        """Dense ``U[i0:i1, i0:j1]`` read from the band.
+
+        In LAPACK's column-major band ``U_ij = cb[u + i - j, j]`` lies at
+        ``u + i + u j`` of the flat storage: the rows are one strided view
+        (steps 1 and ``u``), whose entries outside the band (other entries
+        of the storage) are masked to zero.
+        """
         shape = (i1 - i0, j1 - i0)
         pattern = self._patterns.get(shape)
         if pattern is None:
@@ -385,11 +391,17 @@ class BandedCholesky:
             inside = (d >= 0) & (d <= self.u)
             pattern = self._patterns[shape] = (inside, (self.u - d)[inside], jj[inside])
         inside, band_row, col = pattern
+        if self.cb.flags.f_contiguous and self.u > 0:
+            flat = self.cb.reshape(-1, order="F")  # a view
+            step = flat.strides[0]
+            view = np.lib.stride_tricks.as_strided(flat[self.u + i0 * (self.u + 1):], shape=shape,
+                                                   strides=(step, self.u * step), writeable=False)
+            return np.where(inside, view, 0.0)
         out = np.zeros(shape)
         out[inside] = self.cb[band_row, i0 + col]
         return out
 
-    def windows(self, block: int):
+    def windows(self, block: int, scaled: bool = True):
         """Dense windows of ``H^{-1}`` from the end of the track to its start (module doc).
 
         Parameters
@@ -397,6 +409,10 @@ class BandedCholesky:
         block : int
             Rows per step, ``c`` (a multiple of the state size keeps each
             state's block within one step's rows).
+        scaled : bool
+            False: the windows of ``H_s^{-1}`` (of the unit-diagonal matrix;
+            ``H^{-1} = D^{-1/2} H_s^{-1} D^{-1/2}``, ``scale`` is ``D^{-1/2}``),
+            for a caller that scales its few entries itself.
 
         Yields
         ------
@@ -435,8 +451,11 @@ class BandedCholesky:
             new[c:, :c] = -X.T
             new[c:, c:] = sigma_KK
             window = new
-            s = self.scale[i0:j1]
-            yield i0, c, window * s[:, None] * s[None, :]
+            if scaled:
+                s = self.scale[i0:j1]
+                yield i0, c, window * s[:, None] * s[None, :]
+            else:
+                yield i0, c, window
 
     def leverages(self, A, block: int | None = None) -> np.ndarray:
         r"""``h_i = a_i^T H^{-1} a_i`` for every row ``a_i`` of the sparse ``A``, in one sweep.
@@ -488,7 +507,7 @@ class BandedCholesky:
         # the sorted rows of each step: [bounds[i], bounds[i + 1]) for the step at i block
         bounds = np.searchsorted(sorted_rows.first, np.arange(0, n + block, block))
         with one_blas_thread():
-            for start, c, sigma in self.windows(block):
+            for start, c, sigma in self.windows(block, scaled=False):
                 lo, hi = bounds[start // block], bounds[start // block + 1]
                 if lo == hi:
                     continue
@@ -499,6 +518,7 @@ class BandedCholesky:
                 vals = np.zeros((len(rows), k))
                 cols[local, position] = A.indices[at] - start
                 vals[local, position] = A.data[at]
+                vals *= self.scale[start + cols]  # a_i D^{-1/2}: the window is of H_s^{-1}
                 W = sigma[cols[:, :, None], cols[:, None, :]]  # each row's k x k of the window
                 lev[rows] = (np.einsum("rab,rb->ra", W, vals) * vals).sum(axis=1)
         return lev
