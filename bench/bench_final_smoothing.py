@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The final smoothing of a long flight: wall time and memory peak per stage (issue 15).
 
-    nice -n 10 python bench/bench_final_smoothing.py [--minutes 2,30] [--code DIR] [--baseline DIR]
+    nice -n 10 python bench/bench_final_smoothing.py [--minutes 2,30] [--code DIR] [--baseline DIR] [--tracemalloc]
 
 What online mode does after its last step (``tracker._smooth_online``),
 without the online pass before it: on a Doppler-level ``curve`` flight of
@@ -85,19 +85,37 @@ def child(args):
     x0 = x0 + np.random.default_rng(1).normal(0, 1, x0.shape) * np.r_[np.ones(d), np.full(d, 0.3)]
     before = _rss_mb()
     out = {"states": problem.n_states, "dopplers": problem.n_measurements, "rss_before_mb": before}
+    traced = []
+    if args.tracemalloc:
+        import tracemalloc
+        tracemalloc.start()
+        traced_before = tracemalloc.get_traced_memory()[0]
+
+    def traced_peak():
+        if args.tracemalloc:
+            traced.append((tracemalloc.get_traced_memory()[1] - traced_before) / 2**20)
+            tracemalloc.reset_peak()
+    c0 = time.process_time()
     with PeakRss() as p1:
         t0 = time.perf_counter()
         sol = solve_batch(problem, x0, max_iterations=config.max_iterations, covariances=False).solution
         t1 = time.perf_counter()
+    c1 = time.process_time()
+    traced_peak()
     with PeakRss() as p2:
         pr, x, calib = calibration_step(problem, sol.x, config)
         t2 = time.perf_counter()
+    c2 = time.process_time()
+    traced_peak()
     with PeakRss() as p3:
         pr, final, n_rejected = reject_outliers(site, meas, pr, x, config, calib)
         t3 = time.perf_counter()
+    c3 = time.process_time()
+    traced_peak()
     out.update({"lm_s": t1 - t0, "calibration_s": t2 - t1, "covariance_and_rejection_s": t3 - t2,
                 "total_s": t3 - t0, "peak_lm_mb": p1.peak - before, "peak_calibration_mb": p2.peak - before,
-                "peak_covariance_mb": p3.peak - before, "covariance_s": final.covariance_s})
+                "peak_covariance_mb": p3.peak - before, "covariance_s": final.covariance_s,
+                "cpu_s": [c1 - c0, c2 - c1, c3 - c2], "traced_peak_mb": traced})
     out.update({"rejected": n_rejected, "noise_hz": calib.noise_hz.tolist(),
                 "effective_count": calib.effective_count.tolist(), "accel_psd_m2ps3": calib.accel_psd_m2ps3,
                 "rounds": calib.rounds})
@@ -105,9 +123,9 @@ def child(args):
     print("RESULT " + json.dumps(out))
 
 
-def run(code, minutes, save):
+def run(code, minutes, save, trace=False):
     proc = subprocess.run([sys.executable, __file__, "--child", "--code", str(code), "--minutes", str(minutes),
-                           "--save", save], capture_output=True, text=True)
+                           "--save", save] + (["--tracemalloc"] if trace else []), capture_output=True, text=True)
     line = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
     if proc.returncode or not line:
         print(f"{code} {minutes:g} min: failed\n{proc.stderr[-2000:]}")
@@ -120,6 +138,9 @@ def main(argv=None):
     ap.add_argument("--minutes", default="2,30")
     ap.add_argument("--code", default=str(ROOT))
     ap.add_argument("--baseline", default=None, help="another checkout, run on the same flights")
+    ap.add_argument("--tracemalloc", action="store_true",
+                    help="also each stage's peak of traced (Python and NumPy) memory above the start: the "
+                         "allocator's retention left out (slower)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--save", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -136,7 +157,7 @@ def main(argv=None):
             got = {}
             for name, code in codes:
                 save = os.path.join(tmp, f"{name}_{m:g}.npz")
-                res = run(code, m, save)
+                res = run(code, m, save, args.tracemalloc)
                 if res is None:
                     continue
                 got[name] = (res, save)
@@ -146,6 +167,11 @@ def main(argv=None):
                       f"{res['total_s']:6.2f} s; peak above the start: LM {res['peak_lm_mb']:5.0f} MB, calibration "
                       f"{res['peak_calibration_mb']:5.0f} MB, covariances {res['peak_covariance_mb']:5.0f} MB "
                       f"(start {res['rss_before_mb']:.0f} MB)", flush=True)
+                cpu = res.get("cpu_s", [np.nan] * 3)
+                print(f"      {'':8s}  CPU: LM {cpu[0]:6.2f} s, calibration {cpu[1]:6.2f} s, rejection + "
+                      f"covariances {cpu[2]:6.2f} s, total {sum(cpu):6.2f} s"
+                      + ("; traced peaks above the start: " + ", ".join(f"{v:.0f}" for v in res["traced_peak_mb"])
+                         + " MB" if res.get("traced_peak_mb") else ""), flush=True)
             if len(got) == 2:
                 (a, fa), (b, fb) = got["code"], got["baseline"]
                 za, zb = np.load(fa), np.load(fb)
