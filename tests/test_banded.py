@@ -10,6 +10,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 import dtrack.backend.banded as banded
+import dtrack.backend.graph as graph
 from dtrack.backend.banded import BandedInformation, SingularInformation, bandwidth
 from dtrack.backend.batch import block_tridiagonal_marginals
 from dtrack.backend.config import BackendConfig
@@ -167,6 +168,38 @@ def test_problem_information_equals_the_dense_normal_matrix(grid_offsets_s, wind
         H = (A.T @ A).toarray()
         np.testing.assert_allclose(problem.information(A).toarray(), H, rtol=1e-12,
                                    atol=1e-13 * np.abs(H).max())
+
+
+@pytest.mark.parametrize("case", ["aligned", "off-grid", "instantaneous", "clocked"])
+def test_chunked_predictions_equal_one_pass(case, monkeypatch):
+    """The whole-track passes predict the Dopplers a chunk at a time (bounded temporaries):
+    the same Jacobian, residuals and cost as one pass, to the bit (windows on the states, off
+    them, instantaneous, interpolated for free clock offsets)."""
+    sim = {"off-grid": {"grid_offsets_s": (0.0, 0.013, 0.029, 0.041)},
+           "clocked": {"clock_offsets_s": (0.0, 0.3, -0.2, 0.1)}}.get(case, {})
+    s, f, rng = Scenario("L", "four-receivers", 3).build()
+    meas, _, _ = simulate_dopplers(s, f, rng, DopplerSimConfig(**sim))
+    meas = meas.select(meas.t_s <= 4.0)
+    cfg = BackendConfig(robust="huber", window_s=0.0 if case == "instantaneous" else 0.5)
+    if case == "clocked":
+        pr = build_problem(s, meas, cfg, clock_s=np.array([0.0, 0.31, -0.19, 0.08]),
+                           clock_free=[False, True, True, True])
+        assert pr.interpolated.any()
+    else:
+        pr = build_problem(s, meas, cfg)
+    t = pr.grid.t_s
+    x = np.column_stack([f.position_at(t)[:, :2], f.velocity_at(t)[:, :2]])
+    x = x + np.random.default_rng(1).normal(0, [3.0, 3.0, 0.5, 0.5], x.shape)
+    A1, b1, c1 = pr.linearize(x)
+    e1, _ = pr.doppler_residuals(x)
+    monkeypatch.setattr(graph, "RESIDUAL_CHUNK", 37)
+    assert pr.n_measurements > 3 * graph.RESIDUAL_CHUNK
+    A2, b2, c2 = pr.linearize(x)
+    e2, _ = pr.doppler_residuals(x)
+    assert (A1 != A2).nnz == 0 and A1.nnz == A2.nnz
+    np.testing.assert_array_equal(b1, b2)
+    np.testing.assert_array_equal(e1, e2)
+    assert c1 == c2 and pr.cost(x) == c1
 
 
 @pytest.mark.parametrize("grid_offsets_s", [(), (0.0, 0.013, 0.029, 0.041)])

@@ -57,6 +57,9 @@ from dtrack.io.site import Site
 from dtrack.types import DopplerMeasurements
 from factors import C, P, V, DopplerGeometry, clocked_doppler_factor, doppler_factor, noise_model
 
+#: Dopplers predicted at a time in the whole-track passes (:meth:`Problem._all_residuals`).
+RESIDUAL_CHUNK = 1 << 14
+
 
 def check_observable(site: Site) -> int:
     """Dimension of the problem (2 or 3), or :class:`UnobservableError`.
@@ -309,8 +312,35 @@ class Problem:
             zero on interpolated windows (a free clock: :meth:`linearize`
             takes their eight terms from :meth:`_residuals`).
         """
-        err, terms, _, _ = self._residuals(x, measurements)
+        err, terms, _, _ = self._all_residuals(x) if measurements is None else self._residuals(x, measurements)
         return err, terms
+
+    def _all_residuals(self, x):
+        """:meth:`_residuals` of every measurement, :data:`RESIDUAL_CHUNK` at a time.
+
+        Each Doppler's prediction is its own (elementwise) arithmetic, so the
+        numbers are those of one pass; the geometry's temporaries (some
+        thirty arrays of ``m x 3``) are a chunk's, not a whole flight's (on
+        the 30-minute flight they were as large as the information's band).
+        """
+        m = self.n_measurements
+        if m <= RESIDUAL_CHUNK:
+            return self._residuals(x)
+        err, clock_col = np.empty(m), np.empty(m)
+        terms = tuple(np.empty((m, self.dim)) for _ in range(4))
+        where, eights = [], []
+        for lo in range(0, m, RESIDUAL_CHUNK):
+            hi = min(lo + RESIDUAL_CHUNK, m)
+            e, t, c, inter = self._residuals(x, np.arange(lo, hi))
+            err[lo:hi], clock_col[lo:hi] = e, c
+            for whole, part in zip(terms, t):
+                whole[lo:hi] = part
+            if inter is not None:
+                where.append(inter[0] + lo)
+                eights.append(inter[1])
+        interp = None if not where else (np.concatenate(where),
+                                         [np.concatenate([e8[r] for e8 in eights]) for r in range(8)])
+        return err, terms, clock_col, interp
 
     def _residuals(self, x, measurements=None):
         """:meth:`doppler_residuals`, ``de/dd`` per measurement (0 where the clock is
@@ -424,7 +454,7 @@ class Problem:
         d, s, n = self.dim, self.state_size, self.n_states
         m = self.n_measurements
         nc = self.n_clock
-        err, terms, clock_col, interp = self._residuals(x)
+        err, terms, clock_col, interp = self._all_residuals(x)
         r = err / self.sigma_hz
         w, loss = robust_weight_and_loss(r, self.config.robust, self.config.robust_k)
         scale = np.sqrt(w) / self.sigma_hz
