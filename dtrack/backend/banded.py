@@ -101,6 +101,53 @@ def one_blas_thread():
             _held.depth = 0
 
 
+#: Freed bytes below which :func:`release_freed_memory` does nothing (a trim walks the heap).
+TRIM_BYTES = 1 << 24
+#: Arrays from this size on are mapped and unmapped on their own once a long
+#: track was seen (:func:`release_freed_memory`), bytes.
+MMAP_THRESHOLD_BYTES = 1 << 20
+_libc = None
+
+
+def release_freed_memory(nbytes: int) -> bool:
+    """Give freed arrays' pages back to the system where ``nbytes`` of arrays are (or are about to be) freed.
+
+    glibc's ``malloc`` raises its mmap threshold to the largest array freed
+    (up to 32 MB), so after the first iteration of a long track the
+    Jacobian's and the geometry's arrays come from its heap, and what is
+    freed there stays resident while the next iteration maps new ones: on
+    the 30-minute flight's final smoothing the resident peaks were some
+    30 MB above what the stages held (RSS 111, 143, 164 MB above the start
+    against 82, 106, 123 MB traced).  So the first time a whole-track
+    iteration holds or frees at least :data:`TRIM_BYTES`, the threshold is fixed at
+    :data:`MMAP_THRESHOLD_BYTES` (``mallopt(M_MMAP_THRESHOLD)``, for the
+    rest of the process: arrays of a megabyte or more are unmapped when
+    freed; this took the peaks to 85, 114, 128 MB at the same CPU time) and
+    the heap is trimmed (``malloc_trim(0)``).  Elsewhere than glibc it does
+    nothing.
+
+    Returns
+    -------
+    bool
+        Whether the allocator was asked.
+    """
+    global _libc
+    if nbytes < TRIM_BYTES:
+        return False
+    if _libc is None:
+        try:
+            import ctypes
+            libc = ctypes.CDLL("libc.so.6")
+            libc.mallopt(-3, MMAP_THRESHOLD_BYTES)  # M_MMAP_THRESHOLD
+            _libc = libc
+        except (OSError, AttributeError):
+            _libc = False
+    if not _libc:
+        return False
+    _libc.malloc_trim(0)
+    return True
+
+
 def single_threaded_blas(fn):
     """Run ``fn`` inside :func:`one_blas_thread`."""
     @functools.wraps(fn)

@@ -35,7 +35,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from dtrack.backend.banded import BandedInformation, SingularInformation, single_threaded_blas
+from dtrack.backend.banded import (BandedInformation, SingularInformation, release_freed_memory,
+                                   single_threaded_blas)
 from dtrack.backend.graph import Problem
 from dtrack.backend.slices import drain, lm_units
 from dtrack.errors import NumericalError
@@ -113,6 +114,8 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
     it = 0
     for it in range(1, max_iterations + 1):
         system = _NormalEquations(A, problem)
+        if it == 1:
+            release_freed_memory(system.nbytes)  # a long track: big arrays unmapped when freed from now on
         g = A.T @ b
         del A  # (the system holds it)
         diag = system.diagonal() + 1e-9
@@ -131,7 +134,9 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
                 accepted = True
                 break
             lam *= 10
+        freed = system.nbytes
         del system  # the next linearisation's band replaces it (one band alive at a time)
+        release_freed_memory(freed)
         if not accepted:
             converged = True  # no descent direction left at any damping: a minimum
             break
@@ -168,6 +173,9 @@ class _NormalEquations:
         else:
             self._band = problem.information(A)
             self._diagonal = self._band.diagonal()
+        #: what it holds (the Jacobian and the band or the sparse H), bytes
+        self.nbytes = A.data.nbytes + A.indices.nbytes + A.indptr.nbytes + (
+            self._band.ab.nbytes if self._band is not None else self._H.data.nbytes + self._H.indices.nbytes)
 
     def diagonal(self) -> np.ndarray:
         return self._diagonal
@@ -406,6 +414,9 @@ def marginal_covariances(problem: Problem, x, *, priors=(), states=None, with_cl
         S_inv = 0.5 * (S_inv + S_inv.T)
     states = np.arange(n) if states is None else np.asarray(list(states), dtype=int)
     out = chol.diagonal_blocks(s, states)
+    freed = chol.cb.nbytes
+    del chol
+    release_freed_memory(freed)
     if Y is not None:
         Yk = Y.reshape(n, s, nc)[states]
         out += np.einsum("kic,cd,kjd->kij", Yk, S_inv, Yk)

@@ -74,6 +74,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from dtrack.backend.banded import release_freed_memory
 from dtrack.backend.batch import levenberg_marquardt
 from dtrack.backend.graph import Problem
 from dtrack.backend.models import ConstantVelocity, MIN_STEP_S
@@ -201,7 +202,11 @@ def row_leverages(problem: Problem, x, priors=()) -> tuple[np.ndarray, np.ndarra
         raise ValueError("row_leverages: a problem with free clock offsets is not banded")
     A, b, _ = problem.linearize(x, priors)
     chol = problem.information(A).cholesky(overwrite=True)
-    return chol.leverages(A), b
+    lev = chol.leverages(A)
+    freed = chol.cb.nbytes + A.data.nbytes + A.indices.nbytes
+    del chol, A
+    release_freed_memory(freed)
+    return lev, b
 
 
 def effective_count(t_s, residual_hz, max_lag: int | None = None) -> float:
