@@ -97,6 +97,9 @@ def test_band_of_chosen_rows_equals_their_dense_normal_matrix(monkeypatch):
     assert info.u == bandwidth(part)
     H = (part.T @ part).toarray()
     np.testing.assert_allclose(info.toarray(), H, rtol=1e-13, atol=1e-13 * np.abs(H).max())
+    mask = np.zeros(A.shape[0], dtype=bool)
+    mask[chosen] = True
+    np.testing.assert_array_equal(BandedInformation.from_jacobian(A, rows=mask).ab, info.ab)
     wide = BandedInformation.from_jacobian(A, rows=chosen, min_bandwidth=30)
     assert wide.u == 30
     np.testing.assert_allclose(wide.toarray(), H, rtol=1e-13, atol=1e-13 * np.abs(H).max())

@@ -203,7 +203,8 @@ class _SortedRows:
     A : scipy.sparse.csr_matrix
         Canonical (each entry once).
     rows : ndarray of int
-        The nonempty rows (of ``rows`` when given), by first column (stable).
+        The nonempty rows (of ``rows``, indices or a mask, when given), by
+        first column (stable).
     first, last : ndarray of int
         Their first and last columns.
     """
@@ -218,7 +219,8 @@ class _SortedRows:
         first = np.minimum.reduceat(A.indices, starts) if len(full) else np.zeros(0, dtype=int)
         last = np.maximum.reduceat(A.indices, starts) if len(full) else np.zeros(0, dtype=int)
         if rows is not None:
-            chosen = np.isin(full, np.asarray(rows, dtype=np.intp))
+            rows = np.asarray(rows)
+            chosen = rows[full] if rows.dtype == bool else np.isin(full, rows.astype(np.intp))
             full, first, last = full[chosen], first[chosen], last[chosen]
         order = np.argsort(first, kind="stable")
         self.rows, self.first, self.last = full[order], first[order], last[order]

@@ -429,7 +429,8 @@ class Problem:
         self._motion_system()
         B0, B1 = self._motion_cache["blocks"]
         chain = (B0.T @ B0, B0.T @ B0 + B1.T @ B1, B1.T @ B1, B0.T @ B1)
-        rows = np.r_[np.arange(m), np.arange(m + k, A.shape[0])]
+        rows = np.ones(A.shape[0], dtype=bool)
+        rows[m:m + k] = False
         info = BandedInformation.from_jacobian(A, rows=rows, min_bandwidth=chain_bandwidth(*chain))
         return info.add_chain(*chain)
 
