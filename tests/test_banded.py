@@ -10,6 +10,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 import dtrack.backend.banded as banded
+import dtrack.backend.graph as graph
 from dtrack.backend.banded import BandedInformation, SingularInformation, bandwidth
 from dtrack.backend.batch import block_tridiagonal_marginals
 from dtrack.backend.config import BackendConfig
@@ -84,6 +85,46 @@ def test_singular_information_says_where():
         BandedInformation.from_jacobian(sp.csr_matrix(C)).cholesky()
 
 
+def test_band_of_chosen_rows_equals_their_dense_normal_matrix(monkeypatch):
+    """Rows chosen out of order and with gaps (as Problem.information leaves the motion rows
+    out): the band of just those rows, at the width they need (or a wider one asked for)."""
+    monkeypatch.setattr(banded, "_CHUNK_PAIRS", 40)
+    rng = np.random.default_rng(11)
+    A = _banded_jacobian(rng, 90, 12)
+    chosen = rng.permutation(A.shape[0])[: A.shape[0] // 3]
+    part = A[np.sort(chosen)]
+    info = BandedInformation.from_jacobian(A, rows=chosen)
+    assert info.u == bandwidth(part)
+    H = (part.T @ part).toarray()
+    np.testing.assert_allclose(info.toarray(), H, rtol=1e-13, atol=1e-13 * np.abs(H).max())
+    mask = np.zeros(A.shape[0], dtype=bool)
+    mask[chosen] = True
+    np.testing.assert_array_equal(BandedInformation.from_jacobian(A, rows=mask).ab, info.ab)
+    wide = BandedInformation.from_jacobian(A, rows=chosen, min_bandwidth=30)
+    assert wide.u == 30
+    np.testing.assert_allclose(wide.toarray(), H, rtol=1e-13, atol=1e-13 * np.abs(H).max())
+
+
+@pytest.mark.parametrize("n,u,block", [(150, 17, None), (61, 5, 1), (40, 39, 7), (97, 11, 200)])
+def test_leverages_equal_the_dense_quadratic_forms(n, u, block):
+    """``diag(A H^{-1} A^T)`` from the sweep against the dense inverse: rows of any width up
+    to the band (a weak diagonal of single entries, rows at both ends), an empty row, steps
+    of one index, steps longer than the track; they sum to the columns' count."""
+    rng = np.random.default_rng([n, u, 7])
+    A = _banded_jacobian(rng, n, u, nnz=u + 1)
+    A = sp.vstack([A, sp.csr_matrix((1, n))]).tocsr()  # an empty row
+    A = A[rng.permutation(A.shape[0])]  # rows in no particular order
+    dense = A.toarray()
+    ref = np.einsum("ij,jk,ik->i", dense, np.linalg.inv(dense.T @ dense), dense)
+    chol = BandedInformation.from_jacobian(A).cholesky()
+    lev = chol.leverages(A, block)
+    np.testing.assert_allclose(lev, ref, rtol=1e-8, atol=1e-12)
+    assert lev.sum() == pytest.approx(n, rel=1e-9)
+    outside = sp.csr_matrix(([1.0, 1.0], ([0, 0], [0, chol.u + 1])), shape=(1, n + 1))
+    with pytest.raises(ValueError):
+        chol.leverages(outside)
+
+
 @pytest.mark.parametrize("widening", [False, True])
 def test_block_tridiagonal_marginals_equal_the_dense_inverse(widening):
     """Blocks wider than the band (as the leverages' tilings give them): the diagonal blocks
@@ -107,6 +148,61 @@ def test_block_tridiagonal_marginals_equal_the_dense_inverse(widening):
     assert sorted(got) == list(range(n_blocks))
     np.testing.assert_allclose(np.stack([got[i] for i in range(n_blocks)]), ref, rtol=1e-8,
                                atol=1e-12 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("grid_offsets_s,window_s", [((), 0.5), ((0.0, 0.013, 0.029, 0.041), 0.5), ((), 0.0)])
+def test_problem_information_equals_the_dense_normal_matrix(grid_offsets_s, window_s, monkeypatch):
+    """The Doppler and prior rows summed, the motion links added as a chain of constant
+    blocks (Problem.information) against the dense ``A^T A`` of the same linearisation:
+    windows on the states and off them, instantaneous Dopplers (a band narrower than
+    the links'), a prior, a track of one state."""
+    monkeypatch.setattr(banded, "_CHUNK_PAIRS", 50)  # several stretches of rows
+    s, f, rng = Scenario("L", "four-receivers", 2).build()
+    meas, _, _ = simulate_dopplers(s, f, rng, DopplerSimConfig(grid_offsets_s=grid_offsets_s))
+    meas = meas.select(meas.t_s <= 4.0)
+    pr = build_problem(s, meas, BackendConfig(robust="huber", window_s=window_s))
+    t = pr.grid.t_s
+    x = np.column_stack([f.position_at(t)[:, :2], f.velocity_at(t)[:, :2]])
+    x = x + np.random.default_rng(0).normal(0, [3.0, 3.0, 0.5, 0.5], x.shape)
+    priors = [(3, x[3] + 1.0, np.diag([4.0, 9.0, 1.0, 0.25]))]
+    for problem in (pr, pr.subset(float(pr.grid.t0_s))):
+        xs = x[:problem.n_states]
+        A, _, _ = problem.linearize(xs, priors if problem.n_states > 3 else ())
+        H = (A.T @ A).toarray()
+        np.testing.assert_allclose(problem.information(A).toarray(), H, rtol=1e-12,
+                                   atol=1e-13 * np.abs(H).max())
+
+
+@pytest.mark.parametrize("case", ["aligned", "off-grid", "instantaneous", "clocked"])
+def test_chunked_predictions_equal_one_pass(case, monkeypatch):
+    """The whole-track passes predict the Dopplers a chunk at a time (bounded temporaries):
+    the same Jacobian, residuals and cost as one pass, to the bit (windows on the states, off
+    them, instantaneous, interpolated for free clock offsets)."""
+    sim = {"off-grid": {"grid_offsets_s": (0.0, 0.013, 0.029, 0.041)},
+           "clocked": {"clock_offsets_s": (0.0, 0.3, -0.2, 0.1)}}.get(case, {})
+    s, f, rng = Scenario("L", "four-receivers", 3).build()
+    meas, _, _ = simulate_dopplers(s, f, rng, DopplerSimConfig(**sim))
+    meas = meas.select(meas.t_s <= 4.0)
+    cfg = BackendConfig(robust="huber", window_s=0.0 if case == "instantaneous" else 0.5)
+    if case == "clocked":
+        pr = build_problem(s, meas, cfg, clock_s=np.array([0.0, 0.31, -0.19, 0.08]),
+                           clock_free=[False, True, True, True])
+        assert pr.interpolated.any()
+    else:
+        pr = build_problem(s, meas, cfg)
+    t = pr.grid.t_s
+    x = np.column_stack([f.position_at(t)[:, :2], f.velocity_at(t)[:, :2]])
+    x = x + np.random.default_rng(1).normal(0, [3.0, 3.0, 0.5, 0.5], x.shape)
+    A1, b1, c1 = pr.linearize(x)
+    e1, _ = pr.doppler_residuals(x)
+    monkeypatch.setattr(graph, "RESIDUAL_CHUNK", 37)
+    assert pr.n_measurements > 3 * graph.RESIDUAL_CHUNK
+    A2, b2, c2 = pr.linearize(x)
+    e2, _ = pr.doppler_residuals(x)
+    assert (A1 != A2).nnz == 0 and A1.nnz == A2.nnz
+    np.testing.assert_array_equal(b1, b2)
+    np.testing.assert_array_equal(e1, e2)
+    assert c1 == c2 and pr.cost(x) == c1
 
 
 @pytest.mark.parametrize("grid_offsets_s", [(), (0.0, 0.013, 0.029, 0.041)])

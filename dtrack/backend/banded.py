@@ -45,8 +45,10 @@ matrix and its application to short circuit study", PICA 1973.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import re
+import threading
 
 import numpy as np
 import scipy.linalg as sla
@@ -60,8 +62,10 @@ SINGULAR_PIVOT = 1e-7
 
 
 _controller = None
+_held = threading.local()  # how deep this thread is inside one_blas_thread
 
 
+@contextlib.contextmanager
 def one_blas_thread():
     """A context in which BLAS and LAPACK run on one thread.
 
@@ -74,12 +78,74 @@ def one_blas_thread():
     has an earlier measurement).  One ``threadpoolctl`` controller, made at
     the first use (NumPy's and SciPy's OpenBLAS are loaded by then), makes
     entering it cheap (about 40 us; a fresh ``threadpool_limits`` looks the
-    libraries up again, about 1-2 ms).
+    libraries up again, about 1-2 ms); inside it, entering it again costs
+    nothing (the sweeps enter it per window: 80 us each was a third of a
+    long flight's leverage sweep).
     """
     global _controller
+    depth = getattr(_held, "depth", 0)
+    if depth:
+        _held.depth = depth + 1
+        try:
+            yield
+        finally:
+            _held.depth = depth
+        return
     if _controller is None:
         _controller = ThreadpoolController()
-    return _controller.limit(limits=1, user_api="blas")
+    with _controller.limit(limits=1, user_api="blas"):
+        _held.depth = 1
+        try:
+            yield
+        finally:
+            _held.depth = 0
+
+
+#: Freed bytes below which :func:`release_freed_memory` does nothing (a trim walks the heap).
+TRIM_BYTES = 1 << 24
+#: Arrays from this size on are mapped and unmapped on their own once a long
+#: track was seen (:func:`release_freed_memory`), bytes.
+MMAP_THRESHOLD_BYTES = 1 << 20
+_libc = None
+
+
+def release_freed_memory(nbytes: int) -> bool:
+    """Give freed arrays' pages back to the system where ``nbytes`` of arrays are (or are about to be) freed.
+
+    glibc's ``malloc`` raises its mmap threshold to the largest array freed
+    (up to 32 MB), so after the first iteration of a long track the
+    Jacobian's and the geometry's arrays come from its heap, and what is
+    freed there stays resident while the next iteration maps new ones: on
+    the 30-minute flight's final smoothing the resident peaks were some
+    30 MB above what the stages held (RSS 111, 143, 164 MB above the start
+    against 82, 106, 123 MB traced).  So the first time a whole-track
+    iteration holds or frees at least :data:`TRIM_BYTES`, the threshold is fixed at
+    :data:`MMAP_THRESHOLD_BYTES` (``mallopt(M_MMAP_THRESHOLD)``, for the
+    rest of the process: arrays of a megabyte or more are unmapped when
+    freed; this took the peaks to 85, 114, 128 MB at the same CPU time) and
+    the heap is trimmed (``malloc_trim(0)``).  Elsewhere than glibc it does
+    nothing.
+
+    Returns
+    -------
+    bool
+        Whether the allocator was asked.
+    """
+    global _libc
+    if nbytes < TRIM_BYTES:
+        return False
+    if _libc is None:
+        try:
+            import ctypes
+            libc = ctypes.CDLL("libc.so.6")
+            libc.mallopt(-3, MMAP_THRESHOLD_BYTES)  # M_MMAP_THRESHOLD
+            _libc = libc
+        except (OSError, AttributeError):
+            _libc = False
+    if not _libc:
+        return False
+    _libc.malloc_trim(0)
+    return True
 
 
 def single_threaded_blas(fn):
@@ -113,15 +179,76 @@ class SingularInformation(np.linalg.LinAlgError):
 
 def bandwidth(A) -> int:
     """``u``: the largest column distance within one row of the sparse ``A`` (module doc)."""
-    A = sp.csr_matrix(A)
-    lengths = np.diff(A.indptr)
-    rows = np.flatnonzero(lengths)
-    if not len(rows):
-        return 0
-    starts = A.indptr[rows]
-    lo = np.minimum.reduceat(A.indices, starts)
-    hi = np.maximum.reduceat(A.indices, starts)
-    return int((hi - lo).max())
+    rows = _SortedRows(A)
+    return int((rows.last - rows.first).max(initial=0))
+
+
+def chain_bandwidth(first, interior, last, upper) -> int:
+    """The band a block chain's nonzero entries need (:meth:`BandedInformation.add_chain`)."""
+    b = np.asarray(first).shape[0]
+    i, j = np.indices((b, b))
+    diag = (np.asarray(first) != 0) | (np.asarray(interior) != 0) | (np.asarray(last) != 0)
+    return int(max((j - i)[diag & (j >= i)].max(initial=0), (b + j - i)[np.asarray(upper) != 0].max(initial=0)))
+
+
+class _SortedRows:
+    """The nonempty rows of a sparse matrix in the order of their first column.
+
+    The band's sums and the leverages' sweep read the rows a stretch of
+    columns at a time; this gives each stretch's rows and where their
+    entries lie in the CSR arrays (no copy of the matrix).
+
+    Attributes
+    ----------
+    A : scipy.sparse.csr_matrix
+        Canonical (each entry once).
+    rows : ndarray of int
+        The nonempty rows (of ``rows``, indices or a mask, when given), by
+        first column (stable).
+    first, last : ndarray of int
+        Their first and last columns.
+    """
+
+    def __init__(self, A, rows=None):
+        A = sp.csr_matrix(A)
+        A.sum_duplicates()
+        self.A = A
+        self.lengths = np.diff(A.indptr)
+        full = np.flatnonzero(self.lengths)
+        starts = A.indptr[full]  # (each row's entries run to the next nonempty row's start)
+        first = np.minimum.reduceat(A.indices, starts) if len(full) else np.zeros(0, dtype=int)
+        last = np.maximum.reduceat(A.indices, starts) if len(full) else np.zeros(0, dtype=int)
+        if rows is not None:
+            rows = np.asarray(rows)
+            chosen = rows[full] if rows.dtype == bool else np.isin(full, rows.astype(np.intp))
+            full, first, last = full[chosen], first[chosen], last[chosen]
+        order = np.argsort(first, kind="stable")
+        self.rows, self.first, self.last = full[order], first[order], last[order]
+
+    def entries(self, lo: int, hi: int):
+        """The entries of sorted rows ``lo:hi``.
+
+        Returns
+        -------
+        rows : ndarray, shape (r,)
+            Their indices in ``A``.
+        local : ndarray, shape (e,)
+            Each entry's row among them (0 .. r - 1).
+        position : ndarray, shape (e,)
+            Its place within its row (0 .. nnz of the row - 1).
+        at : ndarray, shape (e,)
+            Its index in ``A.indices`` and ``A.data``.
+        """
+        rows = self.rows[lo:hi]
+        s0, ln = self.A.indptr[rows], self.lengths[rows]
+        begin = np.cumsum(ln) - ln
+        position = np.arange(int(ln.sum())) - np.repeat(begin, ln)
+        return rows, np.repeat(np.arange(len(rows)), ln), position, np.repeat(s0, ln) + position
+
+
+#: Row pairs summed into the band at a time (:meth:`BandedInformation.from_jacobian`):
+#: a few MB of temporaries.
+_CHUNK_PAIRS = 1 << 16
 
 
 class BandedInformation:
@@ -139,24 +266,79 @@ class BandedInformation:
         self.n = ab.shape[1]
 
     @classmethod
-    def from_jacobian(cls, A, n: int | None = None) -> "BandedInformation":
-        """The normal matrix of the sparse Jacobian ``A`` (its first ``n`` columns:
-        all by default), summed into the band over chunks of rows, so no copy of
-        ``A`` and no sparse ``H`` of the whole track is made."""
+    def from_jacobian(cls, A, n: int | None = None, rows=None, min_bandwidth: int = 0) -> "BandedInformation":
+        r"""The normal matrix of the sparse Jacobian ``A`` (its first ``n`` columns:
+        all by default; its ``rows`` only when given), summed into the band a
+        stretch of rows at a time, at least ``min_bandwidth`` wide.
+
+        Each row ``a`` adds ``a_i a_j`` to ``H_ij`` for every pair ``i <= j``
+        of its entries; a stretch of rows (by first column) reaches a
+        stretch of columns, whose part of the band is summed by one
+        ``bincount`` over the pairs' places in the band's storage, so no
+        copy of ``A`` and no sparse ``H`` of the whole track is made (a
+        sparse ``A_c^T A_c`` per chunk, its duplicates summed, was most of
+        a long flight's linearisation).
+        """
         A = sp.csr_matrix(A)
         n = A.shape[1] if n is None else int(n)
-        u = bandwidth(A[:, :n] if n < A.shape[1] else A)
-        ab = np.zeros((u + 1, n), order="F")  # LAPACK's layout: no hidden copy in the factorisation
-        for r0 in range(0, A.shape[0], _CHUNK_ROWS):
-            part = A[r0:r0 + _CHUNK_ROWS]
-            if n < A.shape[1]:
-                part = part[:, :n]
-            Hc = (part.T @ part).tocoo()
-            Hc.sum_duplicates()
-            upper = Hc.row <= Hc.col
-            # (each (i, j) once per chunk, so a plain fancy-index sum adds every entry)
-            ab[u + Hc.row[upper] - Hc.col[upper], Hc.col[upper]] += Hc.data[upper]
+        if n < A.shape[1]:
+            A = A[:, :n]  # (free clock offsets' columns: short tracks)
+        rows = _SortedRows(A, rows)
+        A = rows.A
+        u = max(int((rows.last - rows.first).max(initial=0)), int(min_bandwidth))
+        w = u + 1
+        ab = np.zeros((w, n), order="F")  # LAPACK's layout: no hidden copy in the factorisation
+        flat_ab = ab.reshape(-1, order="F")  # a view: entry (u + i - j, j) at u + i - j + j w
+        width = int(rows.lengths.max(initial=0))
+        ia, ib = np.triu_indices(width)
+        step = max(1, min(_CHUNK_ROWS, _CHUNK_PAIRS // max(1, len(ia))))
+        for lo in range(0, len(rows.rows), step):
+            hi = min(lo + step, len(rows.rows))
+            _, local, position, at = rows.entries(lo, hi)
+            k = int(position.max()) + 1
+            cols = np.repeat(rows.first[lo:hi, None], k, axis=1)  # padding: weight 0 at a valid column
+            vals = np.zeros((hi - lo, k))
+            cols[local, position] = A.indices[at]
+            vals[local, position] = A.data[at]
+            pa, pb = np.triu_indices(k)
+            ci, cj = cols[:, pa], cols[:, pb]
+            i, j = np.minimum(ci, cj), np.maximum(ci, cj)
+            c0, c1 = int(rows.first[lo]), int(j.max()) + 1
+            place = (u + i - j) + (j - c0) * w
+            flat_ab[c0 * w:c1 * w] += np.bincount(place.ravel(), (vals[:, pa] * vals[:, pb]).ravel(),
+                                                  minlength=(c1 - c0) * w)
         return cls(ab)
+
+    def add_chain(self, first, interior, last, upper) -> "BandedInformation":
+        r"""Add a block-tridiagonal matrix of constant blocks, in place.
+
+        With blocks of ``b`` indices (``n = N b``): diagonal blocks
+        ``first``, ``interior`` (``N - 2`` times), ``last``, and ``upper`` at
+        every ``(k, k + 1)`` (its transpose below), as the constant-velocity
+        links of a uniform grid give (:meth:`dtrack.backend.graph.Problem.information`).
+
+        Raises
+        ------
+        ValueError
+            A nonzero entry lies outside the band (:func:`chain_bandwidth`).
+        """
+        first, interior, last, upper = (np.asarray(m, dtype=float) for m in (first, interior, last, upper))
+        b = first.shape[0]
+        nb = self.n // b
+        if nb * b != self.n or chain_bandwidth(first, interior, last, upper) > self.u:
+            raise ValueError("add_chain: the blocks do not fit the band")
+        if nb < 2:
+            return self  # one block: no link
+        u = self.u
+        for i in range(b):
+            for j in range(i, b):
+                vals = np.full(nb, interior[i, j])
+                vals[0], vals[-1] = first[i, j], last[i, j]
+                self.ab[u + i - j, j::b] += vals
+            for j in range(b):
+                if upper[i, j] != 0:
+                    self.ab[u + i - j - b, b + j::b] += upper[i, j]
+        return self
 
     def diagonal(self) -> np.ndarray:
         return self.ab[self.u].copy()
@@ -243,7 +425,13 @@ class BandedCholesky:
             return s * sla.cho_solve_banded((self.cb, False), s * rhs, check_finite=False)
 
     def _dense_rows(self, i0: int, i1: int, j1: int) -> np.ndarray:
-        """Dense ``U[i0:i1, i0:j1]`` read from the band."""
+        """Dense ``U[i0:i1, i0:j1]`` read from the band.
+
+        In LAPACK's column-major band ``U_ij = cb[u + i - j, j]`` lies at
+        ``u + i + u j`` of the flat storage: the rows are one strided view
+        (steps 1 and ``u``), whose entries outside the band (other entries
+        of the storage) are masked to zero.
+        """
         shape = (i1 - i0, j1 - i0)
         pattern = self._patterns.get(shape)
         if pattern is None:
@@ -252,11 +440,17 @@ class BandedCholesky:
             inside = (d >= 0) & (d <= self.u)
             pattern = self._patterns[shape] = (inside, (self.u - d)[inside], jj[inside])
         inside, band_row, col = pattern
+        if self.cb.flags.f_contiguous and self.u > 0:
+            flat = self.cb.reshape(-1, order="F")  # a view
+            step = flat.strides[0]
+            view = np.lib.stride_tricks.as_strided(flat[self.u + i0 * (self.u + 1):], shape=shape,
+                                                   strides=(step, self.u * step), writeable=False)
+            return np.where(inside, view, 0.0)
         out = np.zeros(shape)
         out[inside] = self.cb[band_row, i0 + col]
         return out
 
-    def windows(self, block: int):
+    def windows(self, block: int, scaled: bool = True):
         """Dense windows of ``H^{-1}`` from the end of the track to its start (module doc).
 
         Parameters
@@ -264,6 +458,10 @@ class BandedCholesky:
         block : int
             Rows per step, ``c`` (a multiple of the state size keeps each
             state's block within one step's rows).
+        scaled : bool
+            False: the windows of ``H_s^{-1}`` (of the unit-diagonal matrix;
+            ``H^{-1} = D^{-1/2} H_s^{-1} D^{-1/2}``, ``scale`` is ``D^{-1/2}``),
+            for a caller that scales its few entries itself.
 
         Yields
         ------
@@ -302,8 +500,77 @@ class BandedCholesky:
             new[c:, :c] = -X.T
             new[c:, c:] = sigma_KK
             window = new
-            s = self.scale[i0:j1]
-            yield i0, c, window * s[:, None] * s[None, :]
+            if scaled:
+                s = self.scale[i0:j1]
+                yield i0, c, window * s[:, None] * s[None, :]
+            else:
+                yield i0, c, window
+
+    def leverages(self, A, block: int | None = None) -> np.ndarray:
+        r"""``h_i = a_i^T H^{-1} a_i`` for every row ``a_i`` of the sparse ``A``, in one sweep.
+
+        A row whose columns lie within ``u + 1`` consecutive indices (every
+        row of the ``A`` whose ``H = A^T A`` this factors, by the definition
+        of ``u``) lies inside the window of the step holding its first
+        column, ``[i_0, i_1 + u)``; with ``a_i``'s entries ``v`` at columns
+        ``c`` (``k`` of them) and the window ``W``
+
+        .. math::
+
+            h_i = \sum_{a, b} v_a W_{c_a c_b} v_b
+
+        from the ``k x k`` entries of the window gathered per row (a dense
+        ``M W M^T`` over the window's width did 20 times the work: the rows
+        hold 4 entries in 85 columns).  Memory: one window and the step's
+        rows; no copy of ``A`` or of the band.  Time: O(n u^2) for the sweep
+        plus O(nnz k) for the rows.
+
+        Parameters
+        ----------
+        A : scipy.sparse matrix, shape (rows, >= n)
+            Only its first ``n`` columns are read (a row reaching further is
+            an error).
+        block : int, optional
+            Rows of the sweep per step (``u + 1`` rounded up to a multiple
+            of 4 by default).
+
+        Returns
+        -------
+        ndarray, shape (rows,)
+            0 for an empty row.
+
+        Raises
+        ------
+        ValueError
+            A row spans more than ``u + 1`` columns or reaches past ``n``.
+        """
+        sorted_rows = _SortedRows(A)
+        A = sorted_rows.A
+        lev = np.zeros(A.shape[0])
+        if not len(sorted_rows.rows):
+            return lev
+        n, u = self.n, self.u
+        if int((sorted_rows.last - sorted_rows.first).max()) > u or int(sorted_rows.last.max()) >= n:
+            raise ValueError("leverages: a row of A reaches outside the band of its information")
+        block = 4 * -(-(u + 1) // 4) if block is None else max(1, int(block))
+        # the sorted rows of each step: [bounds[i], bounds[i + 1]) for the step at i block
+        bounds = np.searchsorted(sorted_rows.first, np.arange(0, n + block, block))
+        with one_blas_thread():
+            for start, c, sigma in self.windows(block, scaled=False):
+                lo, hi = bounds[start // block], bounds[start // block + 1]
+                if lo == hi:
+                    continue
+                rows, local, position, at = sorted_rows.entries(lo, hi)
+                # each row's entries padded to the longest (weight 0 at the window's first index)
+                k = int(position.max()) + 1
+                cols = np.zeros((len(rows), k), dtype=np.intp)
+                vals = np.zeros((len(rows), k))
+                cols[local, position] = A.indices[at] - start
+                vals[local, position] = A.data[at]
+                vals *= self.scale[start + cols]  # a_i D^{-1/2}: the window is of H_s^{-1}
+                W = sigma[cols[:, :, None], cols[:, None, :]]  # each row's k x k of the window
+                lev[rows] = (np.einsum("rab,rb->ra", W, vals) * vals).sum(axis=1)
+        return lev
 
     def diagonal_blocks(self, size: int, blocks=None) -> np.ndarray:
         """Diagonal blocks ``H^{-1}[k size:(k + 1) size]`` (all ``n // size`` by default).

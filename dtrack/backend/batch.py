@@ -35,7 +35,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from dtrack.backend.banded import BandedInformation, SingularInformation, single_threaded_blas
+from dtrack.backend.banded import (BandedInformation, SingularInformation, release_freed_memory,
+                                   single_threaded_blas)
 from dtrack.backend.graph import Problem
 from dtrack.backend.slices import drain, lm_units
 from dtrack.errors import NumericalError
@@ -112,7 +113,9 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
     converged = False
     it = 0
     for it in range(1, max_iterations + 1):
-        system = _NormalEquations(A, problem.n_clock)
+        system = _NormalEquations(A, problem)
+        if it == 1:
+            release_freed_memory(system.nbytes)  # a long track: big arrays unmapped when freed from now on
         g = A.T @ b
         del A  # (the system holds it)
         diag = system.diagonal() + 1e-9
@@ -131,7 +134,9 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
                 accepted = True
                 break
             lam *= 10
+        freed = system.nbytes
         del system  # the next linearisation's band replaces it (one band alive at a time)
+        release_freed_memory(freed)
         if not accepted:
             converged = True  # no descent direction left at any damping: a minimum
             break
@@ -150,23 +155,27 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
 class _NormalEquations:
     """``H = A^T A`` of one linearisation and its damped solves.
 
-    Without free clock offsets ``H`` is banded (:mod:`dtrack.backend.banded`:
-    a banded Cholesky, O(n u^2) time).  Each solve factors a band in place
-    and a retry (a larger damping) sums the band from ``A`` again, so one
-    band and ``A`` are all it holds (a copy of the band per trial doubled
-    the peak of a long flight's smoothing).  The offsets' columns couple
-    every state they see, so with them a sparse LU.
+    Without free clock offsets ``H`` is banded (:mod:`dtrack.backend.banded`,
+    :meth:`Problem.information`: a banded Cholesky, O(n u^2) time).  Each
+    solve factors a band in place and a retry (a larger damping) sums the
+    band from ``A`` again, so one band and ``A`` are all it holds (a copy of
+    the band per trial doubled the peak of a long flight's smoothing).  The
+    offsets' columns couple every state they see, so with them a sparse LU.
     """
 
-    def __init__(self, A, n_clock: int):
+    def __init__(self, A, problem: Problem):
         self._A = A
+        self._problem = problem
         self._band = self._H = None
-        if n_clock:
+        if problem.n_clock:
             self._H = (A.T @ A).tocsc()
             self._diagonal = self._H.diagonal()
         else:
-            self._band = BandedInformation.from_jacobian(A)
+            self._band = problem.information(A)
             self._diagonal = self._band.diagonal()
+        #: what it holds (the Jacobian and the band or the sparse H), bytes
+        self.nbytes = A.data.nbytes + A.indices.nbytes + A.indptr.nbytes + (
+            self._band.ab.nbytes if self._band is not None else self._H.data.nbytes + self._H.indices.nbytes)
 
     def diagonal(self) -> np.ndarray:
         return self._diagonal
@@ -175,7 +184,7 @@ class _NormalEquations:
         """``(H + diag(damping))^{-1} rhs``; raises LinAlgError or RuntimeError when singular."""
         if self._H is not None:
             return spla.splu(self._H + sp.diags(damping, format="csc"), permc_spec="COLAMD").solve(rhs)
-        band = self._band if self._band is not None else BandedInformation.from_jacobian(self._A)
+        band = self._band if self._band is not None else self._problem.information(self._A)
         self._band = None
         return band.solve_damped(damping, rhs, overwrite=True)
 
@@ -370,7 +379,7 @@ def marginal_covariances(problem: Problem, x, *, priors=(), states=None, with_cl
         H_xc = (A[:, :nx].T @ A_c).toarray()
         H_cc = (A_c.T @ A_c).toarray()
         del A_c
-    H = BandedInformation.from_jacobian(A, nx)
+    H = BandedInformation.from_jacobian(A, nx) if nc else problem.information(A)
     del A
     try:
         chol = H.cholesky(overwrite=True)
@@ -405,6 +414,9 @@ def marginal_covariances(problem: Problem, x, *, priors=(), states=None, with_cl
         S_inv = 0.5 * (S_inv + S_inv.T)
     states = np.arange(n) if states is None else np.asarray(list(states), dtype=int)
     out = chol.diagonal_blocks(s, states)
+    freed = chol.cb.nbytes
+    del chol
+    release_freed_memory(freed)
     if Y is not None:
         Yk = Y.reshape(n, s, nc)[states]
         out += np.einsum("kic,cd,kjd->kij", Yk, S_inv, Yk)

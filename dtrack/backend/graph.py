@@ -46,6 +46,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from dtrack import geometry
+from dtrack.backend.banded import BandedInformation, chain_bandwidth
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.models import (ConstantVelocity, StateGrid, WindowLayout, infer_step_s, instants_s,
                                    layout_windows, make_state_grid, predict_doppler,
@@ -55,6 +56,9 @@ from dtrack.errors import InsufficientDataError, UnobservableError
 from dtrack.io.site import Site
 from dtrack.types import DopplerMeasurements
 from factors import C, P, V, DopplerGeometry, clocked_doppler_factor, doppler_factor, noise_model
+
+#: Dopplers predicted at a time in the whole-track passes (:meth:`Problem._all_residuals`).
+RESIDUAL_CHUNK = 1 << 14
 
 
 def check_observable(site: Site) -> int:
@@ -308,8 +312,35 @@ class Problem:
             zero on interpolated windows (a free clock: :meth:`linearize`
             takes their eight terms from :meth:`_residuals`).
         """
-        err, terms, _, _ = self._residuals(x, measurements)
+        err, terms, _, _ = self._all_residuals(x) if measurements is None else self._residuals(x, measurements)
         return err, terms
+
+    def _all_residuals(self, x):
+        """:meth:`_residuals` of every measurement, :data:`RESIDUAL_CHUNK` at a time.
+
+        Each Doppler's prediction is its own (elementwise) arithmetic, so the
+        numbers are those of one pass; the geometry's temporaries (some
+        thirty arrays of ``m x 3``) are a chunk's, not a whole flight's (on
+        the 30-minute flight they were as large as the information's band).
+        """
+        m = self.n_measurements
+        if m <= RESIDUAL_CHUNK:
+            return self._residuals(x)
+        err, clock_col = np.empty(m), np.empty(m)
+        terms = tuple(np.empty((m, self.dim)) for _ in range(4))
+        where, eights = [], []
+        for lo in range(0, m, RESIDUAL_CHUNK):
+            hi = min(lo + RESIDUAL_CHUNK, m)
+            e, t, c, inter = self._residuals(x, np.arange(lo, hi))
+            err[lo:hi], clock_col[lo:hi] = e, c
+            for whole, part in zip(terms, t):
+                whole[lo:hi] = part
+            if inter is not None:
+                where.append(inter[0] + lo)
+                eights.append(inter[1])
+        interp = None if not where else (np.concatenate(where),
+                                         [np.concatenate([e8[r] for e8 in eights]) for r in range(8)])
+        return err, terms, clock_col, interp
 
     def _residuals(self, x, measurements=None):
         """:meth:`doppler_residuals`, ``de/dd`` per measurement (0 where the clock is
@@ -368,11 +399,40 @@ class Problem:
             rows = np.stack([r0 + rr.ravel()[None, None], r0 + rr.ravel()[None, None]], axis=1)
             cols = np.stack([r0 + cc.ravel()[None, None], r0 + s + cc.ravel()[None, None]], axis=1)
             vals = np.broadcast_to(np.stack([blk0.ravel(), blk1.ravel()])[None, :, None], rows.shape)
-            A = sp.csr_matrix((vals.ravel(), (rows.ravel(), cols.ravel())), shape=((n - 1) * s, n * s))
+            # the axes do not mix (half the entries of each block are exact zeros): not
+            # storing them halves the motion rows of every linearisation, its normal
+            # matrix and leverages, with the same sums
+            nz = (vals != 0).ravel()
+            A = sp.csr_matrix((vals.ravel()[nz], (rows.ravel()[nz], cols.ravel()[nz])),
+                              shape=((n - 1) * s, n * s))
         else:
             A = sp.csr_matrix((0, n * s))
-        self._motion_cache["A"], self._motion_cache["R"] = A, R
+        self._motion_cache["A"], self._motion_cache["R"], self._motion_cache["blocks"] = A, R, (blk0, blk1)
         return A, R
+
+    def information(self, A) -> BandedInformation:
+        r"""``H = A^T A`` of :meth:`linearize`'s ``A``, banded (no free clock offsets).
+
+        The Doppler and prior rows are summed
+        (:meth:`~dtrack.backend.banded.BandedInformation.from_jacobian`); the
+        motion rows are the same at every linearisation and for every link,
+        ``[B_0 \; B_1]`` on ``x_k, x_{k+1}`` with ``B_0 = -R_q F``,
+        ``B_1 = R_q``, so their part is the chain of blocks
+        ``B_0^T B_0`` (first state), ``B_0^T B_0 + B_1^T B_1``,
+        ``B_1^T B_1`` (last state) and ``B_0^T B_1`` above the diagonal
+        (:meth:`~dtrack.backend.banded.BandedInformation.add_chain`): the
+        motion rows, more than half of the rows, are not summed again.
+        """
+        if self.n_clock:
+            raise ValueError("Problem.information: free clock offsets couple every state (not banded)")
+        m, k = self.n_measurements, max(self.n_states - 1, 0) * self.state_size
+        self._motion_system()
+        B0, B1 = self._motion_cache["blocks"]
+        chain = (B0.T @ B0, B0.T @ B0 + B1.T @ B1, B1.T @ B1, B0.T @ B1)
+        rows = np.ones(A.shape[0], dtype=bool)
+        rows[m:m + k] = False
+        info = BandedInformation.from_jacobian(A, rows=rows, min_bandwidth=chain_bandwidth(*chain))
+        return info.add_chain(*chain)
 
     def linearize(self, x, priors=()):
         """Whitened Jacobian, whitened residual and cost at ``x``.
@@ -395,7 +455,7 @@ class Problem:
         d, s, n = self.dim, self.state_size, self.n_states
         m = self.n_measurements
         nc = self.n_clock
-        err, terms, clock_col, interp = self._residuals(x)
+        err, terms, clock_col, interp = self._all_residuals(x)
         r = err / self.sigma_hz
         w, loss = robust_weight_and_loss(r, self.config.robust, self.config.robust_k)
         scale = np.sqrt(w) / self.sigma_hz
