@@ -8,8 +8,9 @@ It depends on :mod:`dtrack.geometry` only; :mod:`dtrack.backend` builds on it.
 """
 
 from factors.bistatic_doppler import (ROBUST_LOSSES, DopplerGeometry, clocked_doppler_factor, doppler_error,
-                                      doppler_factor, guarded_jacobian, noise_model, predict_doppler_point)
+                                      doppler_factor, guarded_jacobian, noise_model, predict_doppler_point,
+                                      stacked_doppler_factor, stacked_noise_model)
 from factors.keys import C, P, V
 
 __all__ = ["C", "P", "V", "ROBUST_LOSSES", "DopplerGeometry", "clocked_doppler_factor", "doppler_error", "doppler_factor",
-           "guarded_jacobian", "noise_model", "predict_doppler_point"]
+           "guarded_jacobian", "noise_model", "predict_doppler_point", "stacked_doppler_factor", "stacked_noise_model"]

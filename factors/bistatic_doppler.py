@@ -1,4 +1,5 @@
-r"""The bistatic-Doppler factor: one ``gtsam.CustomFactor`` per receiver and measurement.
+r"""The bistatic-Doppler factor: one ``gtsam.CustomFactor`` per receiver and measurement
+(or several measurements stacked in one, :func:`stacked_doppler_factor`).
 
 A Doppler measured by a CAF window of length ``T`` centred at ``t`` is the
 mean Doppler over the window, the chord of the bistatic path length between
@@ -199,6 +200,40 @@ def noise_model(sigma_hz: float, robust: str = "none", robust_k: float = 1.345):
     raise ValueError(f"unknown robust loss {robust!r}; choose from {', '.join(ROBUST_LOSSES)}")
 
 
+def stacked_noise_model(sigma_hz, robust: str = "none", robust_k: float = 1.345):
+    """Noise model of several Dopplers in one factor (:func:`stacked_doppler_factor`).
+
+    Each row ``i`` is whitened by its own ``sigma_hz[i]`` and, with a robust
+    loss, reweighted by its own weight ``w(|e_i| / sigma_i)`` (GTSAM's
+    ``Scalar`` reweighting scheme), so the factor's linearisation equals
+    the stack of the rows' own :func:`noise_model` factors (the ``Block``
+    scheme of a one-row factor gives the same weight).
+
+    Parameters
+    ----------
+    sigma_hz : array_like, shape (m,)
+        Standard deviation of each Doppler's error, Hz.
+    robust, robust_k
+        As :func:`noise_model`.
+
+    Notes
+    -----
+    With the ``Scalar`` scheme GTSAM's robust ``error`` is the sum of the
+    rows' losses too (tests/test_factors.py pins both, rows inside and
+    beyond ``robust_k``).
+    """
+    sigma = np.asarray(sigma_hz, dtype=float).reshape(-1)
+    base = gtsam.noiseModel.Diagonal.Sigmas(sigma)
+    if robust == "none":
+        return base
+    scalar = gtsam.noiseModel.mEstimator.Base.ReweightScheme.Scalar
+    if robust == "huber":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(robust_k, scalar), base)
+    if robust == "cauchy":
+        return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Cauchy.Create(robust_k, scalar), base)
+    raise ValueError(f"unknown robust loss {robust!r}; choose from {', '.join(ROBUST_LOSSES)}")
+
+
 @dataclass(frozen=True)
 class _Layout:
     """Keys of a factor and which of them each model term feeds."""
@@ -338,6 +373,78 @@ def factor_keys(start_index, end_index, start_offset_s, end_offset_s, window_s) 
     """The keys :func:`doppler_factor` gives a measurement, in order."""
     return _layout(int(start_index), int(end_index), float(start_offset_s), float(end_offset_s),
                    float(window_s)).keys
+
+
+def _stacked_error_function(rows, keys, this, values, H):
+    xs = [values.atVector(k).tolist() for k in keys]
+    d = len(xs[0])
+    m = len(rows)
+    err = [0.0] * m
+    # blocks[j][i]: the Jacobian row of measurement i for key j (zero where it does not depend on it)
+    blocks = [[[0.0] * d for _ in range(m)] for _ in keys]
+    for i, (measured_hz, geom, start_offset_s, end_offset_s, layout, where) in enumerate(rows):
+        e, jac = _doppler_terms(measured_hz, geom, start_offset_s, end_offset_s, layout, [xs[j] for j in where])
+        err[i] = e
+        for j, row in zip(where, jac):
+            blocks[j][i] = row
+    if H is not None:
+        # checked as the one-row callback checks its rows
+        for block in blocks:
+            for row in block:
+                if not math.isfinite(sum(row)):
+                    raise ValueError("Jacobian has non-finite entries")
+        a = np.array(blocks, dtype=float)  # (keys, m, d), C-contiguous: each a[j] is one key's block
+        for j in range(len(keys)):
+            H[j] = a[j]
+    return np.array(err)
+
+
+def stacked_doppler_factor(measured_hz, geoms, start_index, end_index, start_offset_s, end_offset_s,
+                           noise) -> gtsam.CustomFactor:
+    """One factor holding several Dopplers (e.g. all receivers' at one instant).
+
+    Row ``i`` is exactly :func:`doppler_factor`'s residual and Jacobians for
+    measurement ``i`` (the same :func:`_doppler_terms`), placed on the union
+    of the measurements' keys (zero on the keys it does not touch).  With
+    ``noise`` from :func:`stacked_noise_model` its linearisation is the
+    stack of the measurements' own factors' linearisations, at a fraction of
+    the Python calls: GTSAM calls a factor's callback once per
+    linearisation, and the call, not the arithmetic, is most of its cost.
+
+    Parameters
+    ----------
+    measured_hz : array_like, shape (m,)
+        The measured window-mean Dopplers ``z``, Hz.
+    geoms : sequence of m DopplerGeometry
+        Their receivers' geometry (one ``dim`` for all).
+    start_index, end_index : array_like of int, shape (m,)
+    start_offset_s, end_offset_s : array_like, shape (m,), s
+        As :func:`doppler_factor`, per measurement.
+    noise : gtsam.noiseModel.Base
+        ``m``-dimensional, from :func:`stacked_noise_model`.
+
+    Returns
+    -------
+    gtsam.CustomFactor
+        Keys: each measurement's :func:`doppler_factor` keys, in order of
+        first appearance.
+    """
+    m = len(measured_hz)
+    if not (m == len(geoms) == len(start_index) == len(end_index) == len(start_offset_s) == len(end_offset_s)):
+        raise ValueError("stacked_doppler_factor: one geometry, index and offset per measurement")
+    if m == 0 or noise.dim() != m:
+        raise ValueError(f"stacked_doppler_factor: {m} measurements with a noise model of dimension {noise.dim()}")
+    if len({g.dim for g in geoms}) != 1:
+        raise ValueError("stacked_doppler_factor: measurements of one variable size")
+    keys, rows = [], []
+    for i in range(m):
+        so, eo = float(start_offset_s[i]), float(end_offset_s[i])
+        layout = _layout(int(start_index[i]), int(end_index[i]), so, eo, float(geoms[i].window_s))
+        for k in layout.keys:
+            if k not in keys:
+                keys.append(k)
+        rows.append((float(measured_hz[i]), geoms[i], so, eo, layout, tuple(keys.index(k) for k in layout.keys)))
+    return gtsam.CustomFactor(noise, keys, partial(_stacked_error_function, tuple(rows), tuple(keys)))
 
 
 def _clocked_error_function(measured_hz, geom, step_s, start_offset_s, end_offset_s, clock_ref_s,

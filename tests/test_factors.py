@@ -242,3 +242,57 @@ def test_clock_offset_needs_windowed_dopplers():
     with pytest.raises(ValueError, match="window"):
         clocked_doppler_factor(1.0, DopplerGeometry(TX, RX, LAM, 0.0, 10.0), 0.05, 3, 3, 0.0, 0.0,
                                noise_model(1.0), clock_index=1)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("robust", ["none", "huber", "cauchy"])
+def test_stacked_factor_linearises_as_the_stack_of_single_factors(dim, robust):
+    """Several Dopplers in one factor (the online smoother's, one per instant):
+    its linearisation is, row by row, exactly that of each Doppler's own factor
+    (its sigma, its robust weight: rows inside and far beyond the threshold),
+    on the union of their keys; its error is the sum of theirs."""
+    from factors import stacked_doppler_factor, stacked_noise_model
+    rng = np.random.default_rng(21 + dim)
+    alt = 10.0 if dim == 2 else None
+    rxs = [RX, RX + np.array([60.0, 25.0, 3.0]), RX + np.array([-40.0, 70.0, -1.0]), RX]
+    geoms = [DopplerGeometry(TX, r, LAM, 0.5, alt) for r in rxs]
+    # two on the grid, one bridged at both ends, one with another start state (a jittered stamp)
+    start, end = [4, 4, 4, 5], [14, 14, 14, 15]
+    off_a, off_b = [0.0, 0.0, 0.012, 0.0], [0.0, 0.0, -0.02, 0.007]
+    sigma = np.array([1.0, 0.6, 1.7, 1.0])
+    states = {}
+    for k in (4, 5, 14, 15):
+        states[P(k)] = rng.uniform(-30, 30, dim) + (0.0 if dim == 2 else 10.0) * (np.arange(dim) == 2)
+        states[V(k)] = rng.normal(0, 3, dim)
+    vals = _values(states)
+    k_loss = {"none": 1.345, "huber": 1.345, "cauchy": 2.385}[robust]
+    singles = [doppler_factor(0.0, geoms[i], start[i], end[i], off_a[i], off_b[i], noise_model(sigma[i], robust, k_loss))
+               for i in range(4)]
+    h = np.array([f.unwhitenedError(vals)[0] for f in singles])
+    z = h - np.array([0.3, -5.0, 0.8, 40.0]) * sigma  # residuals inside and beyond the thresholds
+    singles = [doppler_factor(z[i], geoms[i], start[i], end[i], off_a[i], off_b[i], noise_model(sigma[i], robust, k_loss))
+               for i in range(4)]
+    stacked = stacked_doppler_factor(z, geoms, start, end, off_a, off_b, stacked_noise_model(sigma, robust, k_loss))
+    keys = list(stacked.keys())
+    assert keys == list(dict.fromkeys(k for f in singles for k in f.keys()))
+    A, b = stacked.linearize(vals).jacobian()
+    assert A.shape == (4, dim * len(keys))
+    for i, f in enumerate(singles):
+        Ai, bi = f.linearize(vals).jacobian()
+        row = np.zeros(A.shape[1])
+        for j, key in enumerate(f.keys()):
+            c = keys.index(key)
+            row[c * dim:(c + 1) * dim] = Ai[0, j * dim:(j + 1) * dim]
+        np.testing.assert_array_equal(A[i], row)
+        assert b[i] == bi[0]
+    np.testing.assert_array_equal(stacked.unwhitenedError(vals), [f.unwhitenedError(vals)[0] for f in singles])
+    assert stacked.error(vals) == pytest.approx(sum(f.error(vals) for f in singles), rel=1e-12)
+
+
+def test_stacked_factor_rejects_inconsistent_input():
+    from factors import stacked_doppler_factor, stacked_noise_model
+    geom = DopplerGeometry(TX, RX, LAM, 0.5, 10.0)
+    with pytest.raises(ValueError, match="dimension"):
+        stacked_doppler_factor([1.0, 2.0], [geom, geom], [0, 0], [10, 10], [0, 0], [0, 0], stacked_noise_model([1.0]))
+    with pytest.raises(ValueError, match="one geometry"):
+        stacked_doppler_factor([1.0, 2.0], [geom], [0, 0], [10, 10], [0, 0], [0, 0], stacked_noise_model([1.0, 1.0]))

@@ -54,7 +54,8 @@ from dtrack.backend.noise import effective_sigma_hz
 from dtrack.errors import InsufficientDataError, UnobservableError
 from dtrack.io.site import Site
 from dtrack.types import DopplerMeasurements
-from factors import C, P, V, DopplerGeometry, clocked_doppler_factor, doppler_factor, noise_model
+from factors import (C, P, V, DopplerGeometry, clocked_doppler_factor, doppler_factor, noise_model,
+                     stacked_doppler_factor, stacked_noise_model)
 
 
 def check_observable(site: Site) -> int:
@@ -243,6 +244,31 @@ class Problem:
                               int(lay.start_index[i]), int(lay.end_index[i]),
                               float(lay.start_offset_s[i]), float(lay.end_offset_s[i]),
                               self.doppler_noise(i))
+
+    def stacked_doppler_factors(self, indices=None) -> list:
+        """GTSAM factors of measurements ``indices`` (all by default), those stamped
+        at one instant stacked in one (:func:`factors.stacked_doppler_factor`).
+
+        The same linearisation as :meth:`doppler_factor` of each (row by row,
+        each with its own sigma and robust weight), at one Python callback per
+        instant instead of one per receiver; a clocked (interpolated) one
+        stays on its own.  For the online smoother, which uses the
+        linearisation only.
+        """
+        indices = np.arange(self.n_measurements) if indices is None else np.asarray(indices, dtype=int)
+        clocked = self.interpolated[indices]
+        out = [self.doppler_factor(int(i)) for i in indices[clocked]]
+        plain = indices[~clocked]
+        if not len(plain):
+            return out
+        lay = self.layout
+        order = plain[np.argsort(self.t_s[plain], kind="stable")]
+        for group in np.split(order, np.flatnonzero(np.diff(self.t_s[order]) != 0) + 1):
+            out.append(stacked_doppler_factor(
+                self.doppler_hz[group], [self.doppler_geometry(int(i)) for i in group], lay.start_index[group],
+                lay.end_index[group], lay.start_offset_s[group], lay.end_offset_s[group],
+                stacked_noise_model(self.sigma_hz[group], self.config.robust, self.config.robust_k)))
+        return out
 
     def motion_factor(self, k: int):
         """GTSAM's WNOA link between states ``k`` and ``k + 1``."""
@@ -513,8 +539,9 @@ class Problem:
         on the grid from ``k_first`` on, re-indexed from 0."""
         return self.select(self.layout.start_index >= k_first).shifted(-k_first)
 
-    def doppler_factors_of(self, measurements: DopplerMeasurements) -> list:
-        """GTSAM factors of further measurements on this problem's grid.
+    def doppler_factors_of(self, measurements: DopplerMeasurements, stacked: bool = False) -> list:
+        """GTSAM factors of further measurements on this problem's grid
+        (``stacked``: as :meth:`stacked_doppler_factors`).
 
         Their windows may end past the grid's last state (a live tracker adds
         states as it goes): state indices are not clipped to the grid.
@@ -524,6 +551,8 @@ class Problem:
         rows = _measurement_rows(self.site, measurements)
         view = replace(self, layout=layout, t_s=measurements.t_s, doppler_hz=measurements.doppler_hz,
                        sigma_hz=np.full(len(measurements), self.sigma_hz[0]), **rows)
+        if stacked:
+            return view.stacked_doppler_factors()
         return [view.doppler_factor(i) for i in range(len(measurements))]
 
 

@@ -385,10 +385,9 @@ class OnlineTracker:
         n = problem.n_states
         ks = range(first_state, n)
         g = gtsam.NonlinearFactorGraph()
-        lay = problem.layout
-        for i in range(problem.n_measurements):
-            if lay.start_index[i] >= first_state:
-                g.add(problem.doppler_factor(i))
+        # one factor per instant: a third of the Python callbacks with three receivers, the same numbers
+        for f in problem.stacked_doppler_factors(np.flatnonzero(problem.layout.start_index >= first_state)):
+            g.add(f)
         for k in list(ks)[:-1]:
             g.add(problem.motion_factor(k))
         if prior is None:
@@ -865,8 +864,9 @@ class OnlineTracker:
         return self._head.motion_factor(k)
 
     def _factors_of(self, batch: MeasurementBatch):
+        """The smoother's factors of one batch: its Dopplers stacked in one factor."""
         meas = DopplerMeasurements(np.full(len(batch.doppler_hz), batch.t_s), batch.receiver, batch.doppler_hz)
-        return self._head.doppler_factors_of(meas)
+        return self._head.doppler_factors_of(meas, stacked=True)
 
     def _recover(self, batch: MeasurementBatch, exc: Exception):
         """Rebuild the smoother from a batch solve of the recent Dopplers."""
