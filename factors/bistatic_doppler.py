@@ -377,25 +377,25 @@ def factor_keys(start_index, end_index, start_offset_s, end_offset_s, window_s) 
 
 def _stacked_error_function(rows, keys, this, values, H):
     xs = [values.atVector(k).tolist() for k in keys]
-    d = len(xs[0])
-    m = len(rows)
-    err = [0.0] * m
-    # blocks[j][i]: the Jacobian row of measurement i for key j (zero where it does not depend on it)
-    blocks = [[[0.0] * d for _ in range(m)] for _ in keys]
-    for i, (measured_hz, geom, start_offset_s, end_offset_s, layout, where) in enumerate(rows):
-        e, jac = _doppler_terms(measured_hz, geom, start_offset_s, end_offset_s, layout, [xs[j] for j in where])
-        err[i] = e
+    if H is None:
+        return np.array([_doppler_terms(z, geom, so, eo, layout, [xs[j] for j in where])[0]
+                         for z, geom, so, eo, layout, where in rows])
+    d, m = len(xs[0]), len(rows)
+    # the Jacobian blocks (keys, m, d) in C order, zero where a row does not depend on a key
+    flat = [0.0] * (len(keys) * m * d)
+    err = []
+    for i, (z, geom, so, eo, layout, where) in enumerate(rows):
+        e, jac = _doppler_terms(z, geom, so, eo, layout, [xs[j] for j in where])
+        err.append(e)
         for j, row in zip(where, jac):
-            blocks[j][i] = row
-    if H is not None:
-        # checked as the one-row callback checks its rows
-        for block in blocks:
-            for row in block:
-                if not math.isfinite(sum(row)):
-                    raise ValueError("Jacobian has non-finite entries")
-        a = np.array(blocks, dtype=float)  # (keys, m, d), C-contiguous: each a[j] is one key's block
-        for j in range(len(keys)):
-            H[j] = a[j]
+            o = (j * m + i) * d
+            flat[o:o + d] = row
+    # checked as the one-row callback checks its rows
+    if not math.isfinite(sum(flat)):
+        raise ValueError("Jacobian has non-finite entries")
+    blocks = np.array(flat).reshape(len(keys), m, d)
+    for j in range(len(keys)):
+        H[j] = blocks[j]
     return np.array(err)
 
 
