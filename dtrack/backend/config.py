@@ -107,7 +107,7 @@ class BackendConfig:
                                   "one Levenberg-Marquardt pass, dtrack.backend.slices), never in time, "
                                   "so the track is the same on any machine; 0: each runs to its end in the "
                                   "step that starts it (unbounded steps).", unit="units", ge=0)
-    startup_slice_s: float = param(0.015, "Online: wall time a push spends, about, on a start-up solved in "
+    startup_slice_s: float = param(0.005, "Online: wall time a push spends, about, on a start-up solved in "
                                    "slices (background_units > 0) and then on the batches that waited for "
                                    "it; time decides only when they are stepped, never what the track is.",
                                    unit="s", gt=0)

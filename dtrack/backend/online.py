@@ -544,8 +544,9 @@ class OnlineTracker:
         """Advance a start-up solved in slices, then step the batches that
         waited for it, for about ``budget_s`` (at least ``min_steps`` steps).
 
-        The start-up advances a quarter of ``config.background_units`` at a
-        time; once it is done the oldest waiting batches are stepped while the
+        The start-up advances one piece of work at a time (so a push
+        overruns ``budget_s`` by one piece at most); once it is done the
+        oldest waiting batches are stepped while the
         time lasts (a push steps at least one, so the queue shrinks as soon
         as a step takes less than ``config.startup_slice_s``; :meth:`finish` steps what
         still waits).  Time decides only *when* things happen: the start-up's
@@ -554,9 +555,8 @@ class OnlineTracker:
         same on any machine and under any load.
         """
         t_end = time.perf_counter() + budget_s
-        units = max(1, self.config.background_units // 4)
         while self._startup is not None:
-            self._advance_startup(units)
+            self._advance_startup(1)  # one piece (the work's indivisible step), then the clock
             if time.perf_counter() >= t_end:
                 return
         stepped = 0
