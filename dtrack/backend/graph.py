@@ -262,8 +262,13 @@ class Problem:
         if not len(plain):
             return out
         lay = self.layout
-        order = plain[np.argsort(self.t_s[plain], kind="stable")]
-        for group in np.split(order, np.flatnonzero(np.diff(self.t_s[order]) != 0) + 1):
+        t = self.t_s[plain]
+        if (t == t[0]).all():
+            groups = [plain]  # one instant (the online tracker's batch)
+        else:
+            order = plain[np.argsort(t, kind="stable")]
+            groups = np.split(order, np.flatnonzero(np.diff(self.t_s[order]) != 0) + 1)
+        for group in groups:
             out.append(stacked_doppler_factor(
                 self.doppler_hz[group], [self.doppler_geometry(int(i)) for i in group], lay.start_index[group],
                 lay.end_index[group], lay.start_offset_s[group], lay.end_offset_s[group],
