@@ -63,6 +63,37 @@ def test_vectorised_linearisation_equals_gtsam(robust, site_name, step_s):
     np.testing.assert_allclose(A.T @ b, -(Ag.T @ bg), atol=1e-8 * np.abs(Ag.T @ bg).max())
 
 
+@pytest.mark.parametrize("robust,step_s", [("huber", None), ("cauchy", 0.04)])
+def test_stacked_factors_equal_one_factor_per_doppler(robust, step_s):
+    """The online smoother's graph (one factor per instant, Problem.stacked_doppler_factors):
+    the same cost, normal matrix and gradient as one factor per Doppler, to rounding
+    (0.04 s: off-grid window ends, velocities among the keys)."""
+    site, flight, meas = _case("L", "paper", seed=4, outlier_fraction=0.05)
+    meas = _short(meas, 3.0)
+    pr = build_problem(site, meas, BackendConfig(robust=robust), step_s=step_s)
+    rng = np.random.default_rng(1)
+    x = _true_states(pr, flight) + rng.normal(0, 0.3, (pr.n_states, pr.state_size))
+    vals = pr.values(x)
+    single, stacked = gtsam.NonlinearFactorGraph(), gtsam.NonlinearFactorGraph()
+    for i in range(pr.n_measurements):
+        single.add(pr.doppler_factor(i))
+    factors = pr.stacked_doppler_factors()
+    assert len(factors) == len(np.unique(pr.t_s)) < pr.n_measurements
+    for f in factors:
+        stacked.add(f)
+    for k in range(pr.n_states - 1):  # the links, so that every variable is in both
+        single.add(pr.motion_factor(k))
+        stacked.add(pr.motion_factor(k))
+    assert stacked.error(vals) == pytest.approx(single.error(vals), rel=1e-12)
+    order = gtsam.Ordering()
+    for k in range(pr.n_states):
+        order.push_back(P(k))
+        order.push_back(V(k))
+    (A1, b1), (A2, b2) = single.linearize(vals).jacobian(order), stacked.linearize(vals).jacobian(order)
+    np.testing.assert_allclose(A2.T @ A2, A1.T @ A1, rtol=0, atol=1e-12 * np.abs(A1.T @ A1).max())
+    np.testing.assert_allclose(A2.T @ b2, A1.T @ b1, rtol=0, atol=1e-12 * np.abs(A1.T @ b1).max())
+
+
 def test_python_lm_matches_gtsam_lm():
     site, flight, meas = _case("V", seed=3)
     meas = _short(meas, 4.0)
