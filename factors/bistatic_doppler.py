@@ -375,8 +375,16 @@ def factor_keys(start_index, end_index, start_offset_s, end_offset_s, window_s) 
                    float(window_s)).keys
 
 
-def _stacked_error_function(rows, keys, this, values, H):
+def _stacked_error_function(rows, keys, last, this, values, H):
     xs = [values.atVector(k).tolist() for k in keys]
+    # iSAM2 relinearises every factor of the part of the tree it re-eliminates, also those
+    # whose variables kept their linearisation point (on the online flights about 3 of 4
+    # calls): the same inputs give the same outputs, so the last ones are reused
+    if H is not None and last[0] == xs:
+        err, blocks = last[1], last[2]
+        for j in range(len(keys)):
+            H[j] = blocks[j]
+        return err
     if H is None:
         return np.array([_doppler_terms(z, geom, so, eo, layout, [xs[j] for j in where])[0]
                          for z, geom, so, eo, layout, where in rows])
@@ -396,7 +404,10 @@ def _stacked_error_function(rows, keys, this, values, H):
     blocks = np.array(flat).reshape(len(keys), m, d)
     for j in range(len(keys)):
         H[j] = blocks[j]
-    return np.array(err)
+    err = np.array(err)
+    # GTSAM copies what it is handed, so these arrays are never written: safe to hand again
+    last[:] = [xs, err, blocks]
+    return err
 
 
 def stacked_doppler_factor(measured_hz, geoms, start_index, end_index, start_offset_s, end_offset_s,
@@ -444,7 +455,9 @@ def stacked_doppler_factor(measured_hz, geoms, start_index, end_index, start_off
             if k not in keys:
                 keys.append(k)
         rows.append((float(measured_hz[i]), geoms[i], so, eo, layout, tuple(keys.index(k) for k in layout.keys)))
-    return gtsam.CustomFactor(noise, keys, partial(_stacked_error_function, tuple(rows), tuple(keys)))
+    # last: the inputs and outputs of the factor's last linearisation (see the callback)
+    return gtsam.CustomFactor(noise, keys, partial(_stacked_error_function, tuple(rows), tuple(keys),
+                                                   [None, None, None]))
 
 
 def _clocked_error_function(measured_hz, geom, step_s, start_offset_s, end_offset_s, clock_ref_s,

@@ -275,16 +275,20 @@ def test_stacked_factor_linearises_as_the_stack_of_single_factors(dim, robust):
     stacked = stacked_doppler_factor(z, geoms, start, end, off_a, off_b, stacked_noise_model(sigma, robust, k_loss))
     keys = list(stacked.keys())
     assert keys == list(dict.fromkeys(k for f in singles for k in f.keys()))
-    A, b = stacked.linearize(vals).jacobian()
-    assert A.shape == (4, dim * len(keys))
-    for i, f in enumerate(singles):
-        Ai, bi = f.linearize(vals).jacobian()
-        row = np.zeros(A.shape[1])
-        for j, key in enumerate(f.keys()):
-            c = keys.index(key)
-            row[c * dim:(c + 1) * dim] = Ai[0, j * dim:(j + 1) * dim]
-        np.testing.assert_array_equal(A[i], row)
-        assert b[i] == bi[0]
+    moved = gtsam.Values(vals)
+    moved.update(P(14), vals.atVector(P(14)) + 0.3)
+    # at the same values again (the callback reuses its last result), then elsewhere and back
+    for at in (vals, vals, moved, vals):
+        A, b = stacked.linearize(at).jacobian()
+        assert A.shape == (4, dim * len(keys))
+        for i, f in enumerate(singles):
+            Ai, bi = f.linearize(at).jacobian()
+            row = np.zeros(A.shape[1])
+            for j, key in enumerate(f.keys()):
+                c = keys.index(key)
+                row[c * dim:(c + 1) * dim] = Ai[0, j * dim:(j + 1) * dim]
+            np.testing.assert_array_equal(A[i], row)
+            assert b[i] == bi[0]
     np.testing.assert_array_equal(stacked.unwhitenedError(vals), [f.unwhitenedError(vals)[0] for f in singles])
     assert stacked.error(vals) == pytest.approx(sum(f.error(vals) for f in singles), rel=1e-12)
 
