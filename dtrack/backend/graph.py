@@ -7,7 +7,8 @@ noise and the motion model.  From it come
 - the GTSAM graph (:meth:`Problem.graph`): a
   :func:`factors.doppler_factor` per Doppler and a
   ``gtsam.WnoaMotionFactorPoint2/3`` per consecutive pair of states, used by
-  the online smoother and by ``gtsam.Marginals``;
+  ``gtsam.Marginals`` (the online smoother stacks the Dopplers of one instant
+  in one factor, :meth:`Problem.stacked_doppler_factors`, the same linearisation);
 - the same graph linearised in one vectorised pass (:meth:`Problem.linearize`),
   used by the Python-driven Levenberg-Marquardt of :mod:`dtrack.backend.batch`.
   It calls :func:`dtrack.backend.models.predict_doppler` on all measurements
@@ -251,9 +252,9 @@ class Problem:
 
         The same linearisation as :meth:`doppler_factor` of each (row by row,
         each with its own sigma and robust weight), at one Python callback per
-        instant instead of one per receiver; a clocked (interpolated) one
-        stays on its own.  For the online smoother, which uses the
-        linearisation only.
+        instant instead of one per receiver (their errors sum to the same
+        cost too); a clocked (interpolated) one stays on its own.  The online
+        smoother's graphs are made of these.
         """
         indices = np.arange(self.n_measurements) if indices is None else np.asarray(indices, dtype=int)
         clocked = self.interpolated[indices]
