@@ -2,7 +2,7 @@
 
 - :mod:`factors.keys`: the variable keys ``P(k)``, ``V(k)``, ``C(r)``.
 - :mod:`factors.bistatic_doppler`: the window-mean bistatic Doppler factor, a
-  ``gtsam.CustomFactor`` per receiver and measurement.
+  ``gtsam.CustomFactor`` per receiver and measurement (or several stacked in one).
 
 It depends on :mod:`dtrack.geometry` only; :mod:`dtrack.backend` builds on it.
 """
