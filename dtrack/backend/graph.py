@@ -7,7 +7,8 @@ noise and the motion model.  From it come
 - the GTSAM graph (:meth:`Problem.graph`): a
   :func:`factors.doppler_factor` per Doppler and a
   ``gtsam.WnoaMotionFactorPoint2/3`` per consecutive pair of states, used by
-  the online smoother and by ``gtsam.Marginals``;
+  ``gtsam.Marginals`` (the online smoother stacks the Dopplers of one instant
+  in one factor, :meth:`Problem.stacked_doppler_factors`, the same linearisation);
 - the same graph linearised in one vectorised pass (:meth:`Problem.linearize`),
   used by the Python-driven Levenberg-Marquardt of :mod:`dtrack.backend.batch`.
   It calls :func:`dtrack.backend.models.predict_doppler` on all measurements
@@ -55,7 +56,8 @@ from dtrack.backend.noise import effective_sigma_hz
 from dtrack.errors import InsufficientDataError, UnobservableError
 from dtrack.io.site import Site
 from dtrack.types import DopplerMeasurements
-from factors import C, P, V, DopplerGeometry, clocked_doppler_factor, doppler_factor, noise_model
+from factors import (C, P, V, DopplerGeometry, clocked_doppler_factor, doppler_factor, noise_model,
+                     stacked_doppler_factor, stacked_noise_model)
 
 #: Dopplers predicted at a time in the whole-track passes (:meth:`Problem._all_residuals`).
 RESIDUAL_CHUNK = 1 << 14
@@ -247,6 +249,36 @@ class Problem:
                               int(lay.start_index[i]), int(lay.end_index[i]),
                               float(lay.start_offset_s[i]), float(lay.end_offset_s[i]),
                               self.doppler_noise(i))
+
+    def stacked_doppler_factors(self, indices=None) -> list:
+        """GTSAM factors of measurements ``indices`` (all by default), those stamped
+        at one instant stacked in one (:func:`factors.stacked_doppler_factor`).
+
+        The same linearisation as :meth:`doppler_factor` of each (row by row,
+        each with its own sigma and robust weight), at one Python callback per
+        instant instead of one per receiver (their errors sum to the same
+        cost too); a clocked (interpolated) one stays on its own.  The online
+        smoother's graphs are made of these.
+        """
+        indices = np.arange(self.n_measurements) if indices is None else np.asarray(indices, dtype=int)
+        clocked = self.interpolated[indices]
+        out = [self.doppler_factor(int(i)) for i in indices[clocked]]
+        plain = indices[~clocked]
+        if not len(plain):
+            return out
+        lay = self.layout
+        t = self.t_s[plain]
+        if (t == t[0]).all():
+            groups = [plain]  # one instant (the online tracker's batch)
+        else:
+            order = plain[np.argsort(t, kind="stable")]
+            groups = np.split(order, np.flatnonzero(np.diff(self.t_s[order]) != 0) + 1)
+        for group in groups:
+            out.append(stacked_doppler_factor(
+                self.doppler_hz[group], [self.doppler_geometry(int(i)) for i in group], lay.start_index[group],
+                lay.end_index[group], lay.start_offset_s[group], lay.end_offset_s[group],
+                stacked_noise_model(self.sigma_hz[group], self.config.robust, self.config.robust_k)))
+        return out
 
     def motion_factor(self, k: int):
         """GTSAM's WNOA link between states ``k`` and ``k + 1``."""
@@ -573,8 +605,9 @@ class Problem:
         on the grid from ``k_first`` on, re-indexed from 0."""
         return self.select(self.layout.start_index >= k_first).shifted(-k_first)
 
-    def doppler_factors_of(self, measurements: DopplerMeasurements) -> list:
-        """GTSAM factors of further measurements on this problem's grid.
+    def doppler_factors_of(self, measurements: DopplerMeasurements, stacked: bool = False) -> list:
+        """GTSAM factors of further measurements on this problem's grid
+        (``stacked``: as :meth:`stacked_doppler_factors`).
 
         Their windows may end past the grid's last state (a live tracker adds
         states as it goes): state indices are not clipped to the grid.
@@ -584,6 +617,8 @@ class Problem:
         rows = _measurement_rows(self.site, measurements)
         view = replace(self, layout=layout, t_s=measurements.t_s, doppler_hz=measurements.doppler_hz,
                        sigma_hz=np.full(len(measurements), self.sigma_hz[0]), **rows)
+        if stacked:
+            return view.stacked_doppler_factors()
         return [view.doppler_factor(i) for i in range(len(measurements))]
 
 

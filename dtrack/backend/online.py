@@ -385,10 +385,9 @@ class OnlineTracker:
         n = problem.n_states
         ks = range(first_state, n)
         g = gtsam.NonlinearFactorGraph()
-        lay = problem.layout
-        for i in range(problem.n_measurements):
-            if lay.start_index[i] >= first_state:
-                g.add(problem.doppler_factor(i))
+        # one factor per instant: a third of the Python callbacks with three receivers, the same numbers
+        for f in problem.stacked_doppler_factors(np.flatnonzero(problem.layout.start_index >= first_state)):
+            g.add(f)
         for k in list(ks)[:-1]:
             g.add(problem.motion_factor(k))
         if prior is None:
@@ -545,8 +544,9 @@ class OnlineTracker:
         """Advance a start-up solved in slices, then step the batches that
         waited for it, for about ``budget_s`` (at least ``min_steps`` steps).
 
-        The start-up advances a quarter of ``config.background_units`` at a
-        time; once it is done the oldest waiting batches are stepped while the
+        The start-up advances one piece of work at a time (so a push
+        overruns ``budget_s`` by one piece at most); once it is done the
+        oldest waiting batches are stepped while the
         time lasts (a push steps at least one, so the queue shrinks as soon
         as a step takes less than ``config.startup_slice_s``; :meth:`finish` steps what
         still waits).  Time decides only *when* things happen: the start-up's
@@ -555,9 +555,8 @@ class OnlineTracker:
         same on any machine and under any load.
         """
         t_end = time.perf_counter() + budget_s
-        units = max(1, self.config.background_units // 4)
         while self._startup is not None:
-            self._advance_startup(units)
+            self._advance_startup(1)  # one piece (the work's indivisible step), then the clock
             if time.perf_counter() >= t_end:
                 return
         stepped = 0
@@ -865,8 +864,9 @@ class OnlineTracker:
         return self._head.motion_factor(k)
 
     def _factors_of(self, batch: MeasurementBatch):
+        """The smoother's factors of one batch: its Dopplers stacked in one factor."""
         meas = DopplerMeasurements(np.full(len(batch.doppler_hz), batch.t_s), batch.receiver, batch.doppler_hz)
-        return self._head.doppler_factors_of(meas)
+        return self._head.doppler_factors_of(meas, stacked=True)
 
     def _recover(self, batch: MeasurementBatch, exc: Exception):
         """Rebuild the smoother from a batch solve of the recent Dopplers."""
