@@ -179,22 +179,48 @@ class SampleSource:
             for _, out in outs:
                 out[:] = 0
         fb = self.frame_bytes
+        fd = _open_data(self.data_path, scratch)
+        for t0, byte0, n in self.pieces:
+            a, b = max(lo, t0), min(hi, t0 + n)
+            if b <= a:
+                continue
+            raw = _scratch(scratch, key, (b - a) * fb, np.uint8)
+            try:
+                got = os.preadv(fd.fd, [raw], byte0 + (a - t0) * fb)
+            except OSError as exc:
+                raise CaptureError(self.data_path, "(file)", f"cannot read: {exc.strerror or exc}") from None
+            if got != raw.nbytes:
+                raise CaptureError(self.data_path, "(file)", f"short read at sample {a}: the file changed size?")
+            decode_frames(raw, self.datatype, self.num_channels,
+                    [(ch, out[a - lo:b - lo]) for ch, out in outs], scratch)
+
+
+class _DataFile:
+    """An open data file, closed with its owner (a reader's ``scratch``)."""
+
+    fd = None
+
+    def __init__(self, path):
+        self.fd = os.open(path, os.O_RDONLY)
+
+    def __del__(self):
+        if self.fd is not None:
+            os.close(self.fd)
+
+
+def _open_data(path, scratch):
+    """The data file's descriptor, opened once per ``scratch``: a streaming
+    reader reads every piece of a hop through it (positional reads, no shared
+    offset, so a descriptor inherited by a worker process is safe too),
+    instead of an ``open`` per piece."""
+    key = ("fd", path)
+    fd = scratch.get(key)
+    if fd is None:
         try:
-            fh = open(self.data_path, "rb")
+            fd = scratch[key] = _DataFile(path)
         except OSError as exc:
-            raise CaptureError(self.data_path, "(file)", f"cannot read: {exc.strerror or exc}") from None
-        with fh:
-            for t0, byte0, n in self.pieces:
-                a, b = max(lo, t0), min(hi, t0 + n)
-                if b <= a:
-                    continue
-                raw = _scratch(scratch, key, (b - a) * fb, np.uint8)
-                fh.seek(byte0 + (a - t0) * fb)
-                got = fh.readinto(raw)
-                if got != raw.nbytes:
-                    raise CaptureError(self.data_path, "(file)", f"short read at sample {a}: the file changed size?")
-                decode_frames(raw, self.datatype, self.num_channels,
-                        [(ch, out[a - lo:b - lo]) for ch, out in outs], scratch)
+            raise CaptureError(path, "(file)", f"cannot read: {exc.strerror or exc}") from None
+    return fd
 
 
 @dataclass(frozen=True)
