@@ -89,6 +89,8 @@ class FrontendConfig:
                          "more runs each receiver in a worker process (at most 2 * workers processes; BLAS pinned to "
                          "1 thread each).",
                          unit="count", ge=1)
+    worker_threads: bool = param(False, "With workers > 1, run the receivers in threads of this process instead "
+                                 "of worker processes (same numbers).")
     batch_hops: int = param(4, "Instants whose CAFs are computed together (one read, one lag-product pass, "
                             "one batched solve and FFT): fewer calls per hop; the online stream runs up to "
                             "this many hops behind the samples read (1: hop by hop). Same numbers either way.",
