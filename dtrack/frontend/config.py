@@ -91,9 +91,11 @@ class FrontendConfig:
                          unit="count", ge=1)
     worker_threads: bool = param(False, "With workers > 1, run the receivers in threads of this process instead "
                                  "of worker processes (same numbers).")
-    batch_hops: int = param(4, "Instants whose CAFs are computed together (one read, one lag-product pass, "
-                            "one batched solve and FFT): fewer calls per hop; the online stream runs up to "
-                            "this many hops behind the samples read (1: hop by hop). Same numbers either way.",
+    batch_hops: int = param(16, "Instants whose CAFs are computed together (one read, one lag-product pass, "
+                            "one batched solve and FFT, one detection call): fewer calls per hop (16 against 4: "
+                            "-20 % front-end CPU, docs/roofline.md); the online stream runs up to this many hops "
+                            "behind the samples read (1: hop by hop, as the live session runs). Same numbers "
+                            "either way.",
                             unit="count", ge=1)
     track_q_max_scale: float = param(100.0, "Largest factor the adaptive process noise applies to "
                                      "track_q_hz2_s3, set from an average of recent innovations (1 keeps it "
