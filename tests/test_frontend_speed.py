@@ -231,3 +231,23 @@ def test_one_figure_for_every_receiver_draws_what_a_fresh_figure_draws(tmp_path)
         plot_spectrogram(tmp_path / f"own{j}.png", spec, det, smooth, rid, truth)
         a, b = (np.asarray(Image.open(tmp_path / f"{w}{j}.png")) for w in ("shared", "own"))
         assert a.shape == b.shape and np.array_equal(a, b), rid
+
+
+def test_median_rows_is_numpys_median():
+    """The same numbers as ``np.median`` (odd and even rows, NaN rows), without importing ``numpy.ma``."""
+    import subprocess
+    import sys
+
+    from dtrack.frontend.detect import median_rows
+    rng = np.random.default_rng(3)
+    for shape in [(4, 4096), (3, 4095), (1, 1), (2, 2), (5, 7)]:
+        a = rng.exponential(size=shape)
+        assert np.array_equal(median_rows(a), np.median(a, axis=-1)), shape
+    a = rng.exponential(size=(3, 64))
+    a[1, 5] = np.nan
+    np.testing.assert_array_equal(median_rows(a), np.median(a, axis=-1))
+    code = ("import sys, numpy as np; from dtrack.frontend.detect import median_rows; "
+            "median_rows(np.ones((2, 8))); print('numpy.ma' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1]).stdout
+    assert out.strip() == "False"

@@ -347,6 +347,31 @@ def _pair_candidates(n_grid, step_hz, min_apart_hz):
     return pi, pj
 
 
+def median_rows(values):
+    """``np.median(values, axis=-1)``, the same numbers, without what
+    ``np.median`` brings: its NaN check imports ``numpy.ma`` (0.05-0.1 s in
+    every worker process) and its call overhead is most of the cost on 4096
+    cells.
+
+    Parameters
+    ----------
+    values : ndarray, shape (..., n), float
+
+    Returns
+    -------
+    ndarray, shape (...)
+        The middle value (n odd) or the mean of the two middle values (n
+        even); NaN where a row holds a NaN.
+    """
+    a = np.asarray(values, dtype=float)
+    n = a.shape[-1]
+    k = n // 2
+    kth = [k, n - 1] if n % 2 else [k - 1, k, n - 1]
+    part = np.partition(a, kth, axis=-1)
+    mid = part[..., k] if n % 2 else (part[..., k - 1] + part[..., k]) / 2
+    return np.where(np.isnan(part[..., -1]), np.nan, mid)
+
+
 def local_peak_mask(power, mask):
     """Detected cells that are local maxima (circular), along the last axis."""
     p = np.asarray(power)
@@ -427,7 +452,7 @@ def find_candidates_batch(doppler_hz, power, config, spectrum=None, response=Non
     # of every cell whose training cells reach it (masking slow targets):
     # the CFAR sees the median there instead.
     p_cfar = np.array(power, dtype=float)
-    p_cfar[:, np.abs(doppler_hz) < c.zero_doppler_exclusion_hz] = np.median(p_cfar, axis=1)[:, None]
+    p_cfar[:, np.abs(doppler_hz) < c.zero_doppler_exclusion_hz] = median_rows(p_cfar)[:, None]
     detected, noise = ca_cfar(p_cfar, c.cfar_gamma, C, G, circular=True, mode=c.cfar_mode)
     rows, peaks = np.nonzero(local_peak_mask(p_cfar, detected))
     if peaks.size == 0:

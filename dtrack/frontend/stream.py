@@ -39,7 +39,7 @@ from dtrack.frontend.caf import block_caf, fft_length, taper_window
 from dtrack.frontend.cancel import (block_lag_products_ext, cancelled_block_products, column_set, edge_correction,
                                     edge_corrections, normal_equations_from_blocks, solve_weights)
 from dtrack.frontend.config import FrontendConfig
-from dtrack.frontend.detect import TaperResponse, find_candidates_batch
+from dtrack.frontend.detect import TaperResponse, find_candidates_batch, median_rows
 from dtrack.frontend.kalman import (DopplerTracker, adaptive_q_hz2_s3, measurement_sigma_hz, rts_smooth,
                                     window_mean_correction_hz)
 from dtrack.io.capture import Capture, read_capture
@@ -221,7 +221,7 @@ class ReceiverFrontend:
         found = find_candidates_batch(self.doppler, power, self.c, np.stack([sp for _, sp in spectra]),
                                       self.response)
         noise = np.stack([nz for _, _, nz in found])
-        floor = np.median(noise, axis=1)
+        floor = median_rows(noise)
         p_span = np.maximum(power[:, self.span], 1e-300)
         span_db = (10 * np.log10(p_span / floor[:, None])).astype(np.float32)
         snr_span = (10 * np.log10(p_span / noise[:, self.span])).astype(np.float32)
