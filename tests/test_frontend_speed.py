@@ -67,32 +67,6 @@ def test_same_dopplers_with_worker_processes(capture):
     _check(process_capture(capture, FrontendConfig(workers=2)), np.load(REFERENCE))
 
 
-def test_same_dopplers_with_worker_threads(capture):
-    """Receivers in threads of this process: the reference numbers, and a
-    stream closed early leaves no thread behind."""
-    import threading
-
-    from dtrack.frontend import stream_capture
-    cfg = FrontendConfig(workers=2, worker_threads=True)
-    _check(process_capture(capture, cfg), np.load(REFERENCE))
-    before = threading.active_count()
-    stream = stream_capture(capture, cfg)
-    times = [next(stream).t_s for _ in range(3)]
-    assert times == sorted(times) and threading.active_count() > before
-    stream.close()
-    assert threading.active_count() == before
-
-
-def test_a_worker_threads_error_reaches_the_caller_as_itself(capture, monkeypatch):
-    from dtrack.errors import CaptureError
-
-    def broken(self, n_blocks):
-        raise CaptureError(self.rec.data_path, "(file)", "short read")
-    monkeypatch.setattr(ReceiverFrontend, "_advance", broken)
-    with pytest.raises(CaptureError, match="short read"):
-        process_capture(capture, FrontendConfig(workers=2, worker_threads=True))
-
-
 def test_batched_caf_equals_the_one_window_reference_path(capture):
     """Every instant's batched CAF equals :meth:`ReceiverFrontend.caf` (the
     per-window normal equations, Cholesky solve and FFT) on the same blocks."""

@@ -89,8 +89,6 @@ class FrontendConfig:
                          "more runs each receiver in a worker process (at most 2 * workers processes; BLAS pinned to "
                          "1 thread each).",
                          unit="count", ge=1)
-    worker_threads: bool = param(False, "With workers > 1, run the receivers in threads of this process instead "
-                                 "of worker processes (same numbers).")
     batch_hops: int = param(16, "Instants whose CAFs are computed together (one read, one lag-product pass, "
                             "one batched solve and FFT, one detection call): fewer calls per hop (16 against 4: "
                             "-20 % front-end CPU, docs/roofline.md); the online stream runs up to this many hops "

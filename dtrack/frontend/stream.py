@@ -390,9 +390,6 @@ def _run(capture: Capture, config: FrontendConfig, progress=False):
                 results = [frontends[i].process(k) for i in active]
                 yield k, k * config.hop_s + config.window_s / 2, list(zip(active, results)), frontends
         return
-    if config.worker_threads:
-        yield from _run_threads(frontends, ks, config, n_proc)
-        return
     import multiprocessing as mp
     ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
     groups = [list(range(len(frontends)))[j::n_proc] for j in range(n_proc)]
@@ -434,60 +431,6 @@ def _run(capture: Capture, config: FrontendConfig, progress=False):
         for q in queues:
             q.close()
             q.cancel_join_thread()
-
-
-def _run_threads(frontends, ks, config, n_threads):
-    """:func:`_run` with each receiver group in a thread of this process
-    (``worker_threads``): the same output, without the processes' start,
-    pickling and three address spaces; the reads, lag products and FFTs
-    release the GIL, so the threads overlap there."""
-    import queue as queue_mod
-    import threading
-    groups = [list(range(len(frontends)))[j::n_threads] for j in range(n_threads)]
-    queues = [queue_mod.Queue(maxsize=64) for _ in groups]
-    stop = threading.Event()
-
-    def work(indices, q):
-        def put(item):
-            while not stop.is_set():
-                try:
-                    q.put(item, timeout=0.1)
-                    return
-                except queue_mod.Full:
-                    pass
-        try:
-            mine = {i: frontends[i] for i in indices}
-            for k in range(min(f.k_first for f in mine.values()), max(f.k_last for f in mine.values()) + 1):
-                active = [i for i in indices if mine[i].has_instant(k)]
-                if active:
-                    put((k, [(i, mine[i].process(k)) for i in active]))
-                if stop.is_set():
-                    return
-        except BaseException as exc:  # noqa: BLE001 - handed to the consumer, which re-raises it
-            put((None, exc))
-
-    threads = [threading.Thread(target=work, args=(g, q), daemon=True) for g, q in zip(groups, queues)]
-    with threadpool_limits(limits=1):
-        try:
-            for th in threads:
-                th.start()
-            for k in ks:
-                merged = []
-                for g, q in zip(groups, queues):
-                    if not any(frontends[i].has_instant(k) for i in g):
-                        continue
-                    kk, part = q.get()
-                    if kk is None:
-                        raise part
-                    if kk != k:
-                        raise RuntimeError(f"front-end thread out of step: instant {kk}, expected {k}")
-                    merged.extend(part)
-                merged.sort(key=lambda r: r[0])
-                yield k, k * config.hop_s + config.window_s / 2, merged, frontends
-        finally:
-            stop.set()
-            for th in threads:
-                th.join()
 
 
 @dataclass
