@@ -37,7 +37,6 @@ import sys
 import threading
 import time
 import unicodedata
-from importlib import metadata
 from typing import Callable
 
 from dtrack.errors import DtrackError, Interrupted
@@ -59,6 +58,8 @@ class ArgumentParser(argparse.ArgumentParser):
 
 def version() -> str:
     """The installed package's version (``unknown`` when run from a bare checkout)."""
+    from importlib import metadata  # here: 20 ms of imports that every other command can skip
+
     try:
         return metadata.version("dtrack")
     except metadata.PackageNotFoundError:
