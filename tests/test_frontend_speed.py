@@ -214,8 +214,10 @@ def test_median_rows_is_numpys_median():
 
     from dtrack.frontend.detect import median_rows
     rng = np.random.default_rng(3)
-    for shape in [(4, 4096), (3, 4095), (1, 1), (2, 2), (5, 7)]:
+    for shape in [(4, 4096), (3, 4095), (1, 1), (2, 2), (5, 7), (6, 8)]:
         a = rng.exponential(size=shape)
+        assert np.array_equal(median_rows(a), np.median(a, axis=-1)), shape
+        a[:, shape[1] // 3:] = a[:, -1:]                 # ties at the middle
         assert np.array_equal(median_rows(a), np.median(a, axis=-1)), shape
     a = rng.exponential(size=(3, 64))
     a[1, 5] = np.nan

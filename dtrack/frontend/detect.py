@@ -348,10 +348,12 @@ def _pair_candidates(n_grid, step_hz, min_apart_hz):
 
 
 def median_rows(values):
-    """``np.median(values, axis=-1)``, the same numbers, without what
-    ``np.median`` brings: its NaN check imports ``numpy.ma`` (0.05-0.1 s in
-    every worker process) and its call overhead is most of the cost on 4096
-    cells.
+    """``np.median(values, axis=-1)``, the same numbers, at a seventh of the cost.
+
+    One partition at the upper middle cell: the lower middle value is then
+    the largest of the cells before it (``np.median`` partitions at several
+    cells, which NumPy does 7x slower on 4096 cells, and its NaN check
+    imports ``numpy.ma``, 0.05-0.1 s in every worker process).
 
     Parameters
     ----------
@@ -366,10 +368,9 @@ def median_rows(values):
     a = np.asarray(values, dtype=float)
     n = a.shape[-1]
     k = n // 2
-    kth = [k, n - 1] if n % 2 else [k - 1, k, n - 1]
-    part = np.partition(a, kth, axis=-1)
-    mid = part[..., k] if n % 2 else (part[..., k - 1] + part[..., k]) / 2
-    return np.where(np.isnan(part[..., -1]), np.nan, mid)
+    part = np.partition(a, k, axis=-1)
+    mid = part[..., k] if n % 2 else (part[..., :k].max(axis=-1) + part[..., k]) / 2
+    return np.where(np.isnan(a).any(axis=-1), np.nan, mid)
 
 
 def local_peak_mask(power, mask):
