@@ -154,9 +154,16 @@ def _runs(doppler_hz, center_hz, half_hz):
     valid : ndarray of bool, shape (M, n)
         Which entries are bins of the row (False: padding).
     """
-    mask = np.abs(doppler_hz[None, :] - np.asarray(center_hz, dtype=float)[:, None]) <= half_hz
+    c = np.asarray(center_hz, dtype=float)
+    n = len(doppler_hz)
+    # The exact test on a window of cells around each run (searchsorted finds
+    # it; one cell of margin each side for rounding), not on the whole axis.
+    width = min(n, int(2 * half_hz / max(doppler_hz[1] - doppler_hz[0], 1e-300)) + 4) if n > 1 else n
+    first = np.clip(np.searchsorted(doppler_hz, c - half_hz) - 1, 0, n - width)
+    cells = first[:, None] + np.arange(width)
+    mask = np.abs(doppler_hz[cells] - c[:, None]) <= half_hz
     count = mask.sum(axis=1)
-    start = np.argmax(mask, axis=1)
+    start = np.where(count > 0, first + np.argmax(mask, axis=1), 0)
     k = np.arange(max(int(count.max()), 1))
     valid = k[None, :] < count[:, None]
     index = start[:, None] + np.minimum(k[None, :], np.maximum(count - 1, 0)[:, None])
