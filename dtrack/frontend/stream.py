@@ -248,7 +248,8 @@ class ReceiverFrontend:
         p = X[:, taps]
         w = _solve_batch(A, p)
         qs = np.stack([wi[0] for wi in wins])                      # (n, W, K)
-        z = np.stack([wi[1][:, 0] for wi in wins]) - np.matmul(qs[:, :, taps], w[:, :, None])[:, :, 0]
+        cols = qs if len(taps) == qs.shape[-1] else qs[:, :, taps]   # plain ECA: taps are 0..K-1, no copy
+        z = np.stack([wi[1][:, 0] for wi in wins]) - np.matmul(cols, w[:, :, None])[:, :, 0]
         spec = np.fft.fftshift(np.fft.fft(z * self.taper, n=self.nfft, axis=-1), axes=-1)
         power = spec.real ** 2 + spec.imag ** 2
         return list(zip(power, spec))
