@@ -227,3 +227,28 @@ def test_median_rows_is_numpys_median():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parents[1]).stdout
     assert out.strip() == "False"
+
+
+def test_runs_on_a_window_equal_the_test_on_the_whole_axis():
+    """detect._runs (searchsorted, then the exact test on a window of cells)
+    against the plain definition on the whole axis: peaks anywhere, beyond
+    the ends, and centres exactly a half width from a bin."""
+    from dtrack.frontend.detect import _runs
+
+    def plain(doppler_hz, center_hz, half_hz):
+        mask = np.abs(doppler_hz[None, :] - np.asarray(center_hz, dtype=float)[:, None]) <= half_hz
+        count = mask.sum(axis=1)
+        start = np.argmax(mask, axis=1)
+        k = np.arange(max(int(count.max()), 1))
+        return (start[:, None] + np.minimum(k[None, :], np.maximum(count - 1, 0)[:, None]),
+                k[None, :] < count[:, None])
+    rng = np.random.default_rng(11)
+    for nfft, block_s in [(4096, 0.0005), (256, 0.004), (8, 0.1)]:
+        dop = np.fft.fftshift(np.fft.fftfreq(nfft, d=block_s))
+        df = dop[1] - dop[0]
+        for half in [0.5 * df, df, 3.3 * df, 8.0, 1e4]:
+            bins = dop[rng.integers(0, nfft, 40)]
+            c = np.concatenate([rng.uniform(dop[0] - 20, dop[-1] + 20, 100), bins + half, bins - half,
+                                [dop[0] - half, dop[-1] + half]])
+            for got, want in zip(_runs(dop, c, half), plain(dop, c, half)):
+                np.testing.assert_array_equal(got, want)
