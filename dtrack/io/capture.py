@@ -186,7 +186,7 @@ class SampleSource:
                 continue
             raw = _scratch(scratch, key, (b - a) * fb, np.uint8)
             try:
-                got = os.preadv(fd.fd, [raw], byte0 + (a - t0) * fb)
+                got = fd.read_into(raw, byte0 + (a - t0) * fb)
             except OSError as exc:
                 raise CaptureError(self.data_path, "(file)", f"cannot read: {exc.strerror or exc}") from None
             if got != raw.nbytes:
@@ -201,7 +201,25 @@ class _DataFile:
     fd = None
 
     def __init__(self, path):
-        self.fd = os.open(path, os.O_RDONLY)
+        self.path = path
+        self.fd = os.open(path, os.O_RDONLY | getattr(os, "O_BINARY", 0))
+
+    def read_into(self, buf, offset):
+        """Bytes from ``offset`` into ``buf`` (uint8), as many as the file
+        holds: positional reads, repeated until ``buf`` is full or the file
+        ends (one call returns at most about 2 GB)."""
+        n, done = len(buf), 0
+        while done < n:
+            if hasattr(os, "preadv"):
+                got = os.preadv(self.fd, [buf[done:]], offset + done)
+            else:   # no positional read (Windows): a file object per call, as before
+                with open(self.path, "rb") as fh:
+                    fh.seek(offset + done)
+                    got = fh.readinto(buf[done:])
+            if not got:
+                break
+            done += got
+        return done
 
     def __del__(self):
         if self.fd is not None:
