@@ -205,3 +205,50 @@ def test_one_figure_for_every_receiver_draws_what_a_fresh_figure_draws(tmp_path)
         plot_spectrogram(tmp_path / f"own{j}.png", spec, det, smooth, rid, truth)
         a, b = (np.asarray(Image.open(tmp_path / f"{w}{j}.png")) for w in ("shared", "own"))
         assert a.shape == b.shape and np.array_equal(a, b), rid
+
+
+def test_median_rows_is_numpys_median():
+    """The same numbers as ``np.median`` (odd and even rows, NaN rows), without importing ``numpy.ma``."""
+    import subprocess
+    import sys
+
+    from dtrack.frontend.detect import median_rows
+    rng = np.random.default_rng(3)
+    for shape in [(4, 4096), (3, 4095), (1, 1), (2, 2), (5, 7), (6, 8)]:
+        a = rng.exponential(size=shape)
+        assert np.array_equal(median_rows(a), np.median(a, axis=-1)), shape
+        a[:, shape[1] // 3:] = a[:, -1:]                 # ties at the middle
+        assert np.array_equal(median_rows(a), np.median(a, axis=-1)), shape
+    a = rng.exponential(size=(3, 64))
+    a[1, 5] = np.nan
+    np.testing.assert_array_equal(median_rows(a), np.median(a, axis=-1))
+    code = ("import sys, numpy as np; from dtrack.frontend.detect import median_rows; "
+            "median_rows(np.ones((2, 8))); print('numpy.ma' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=Path(__file__).resolve().parents[1]).stdout
+    assert out.strip() == "False"
+
+
+def test_runs_on_a_window_equal_the_test_on_the_whole_axis():
+    """detect._runs (searchsorted, then the exact test on a window of cells)
+    against the plain definition on the whole axis: peaks anywhere, beyond
+    the ends, and centres exactly a half width from a bin."""
+    from dtrack.frontend.detect import _runs
+
+    def plain(doppler_hz, center_hz, half_hz):
+        mask = np.abs(doppler_hz[None, :] - np.asarray(center_hz, dtype=float)[:, None]) <= half_hz
+        count = mask.sum(axis=1)
+        start = np.argmax(mask, axis=1)
+        k = np.arange(max(int(count.max()), 1))
+        return (start[:, None] + np.minimum(k[None, :], np.maximum(count - 1, 0)[:, None]),
+                k[None, :] < count[:, None])
+    rng = np.random.default_rng(11)
+    for nfft, block_s in [(4096, 0.0005), (256, 0.004), (8, 0.1)]:
+        dop = np.fft.fftshift(np.fft.fftfreq(nfft, d=block_s))
+        df = dop[1] - dop[0]
+        for half in [0.5 * df, df, 3.3 * df, 8.0, 1e4]:
+            bins = dop[rng.integers(0, nfft, 40)]
+            c = np.concatenate([rng.uniform(dop[0] - 20, dop[-1] + 20, 100), bins + half, bins - half,
+                                [dop[0] - half, dop[-1] + half]])
+            for got, want in zip(_runs(dop, c, half), plain(dop, c, half)):
+                np.testing.assert_array_equal(got, want)

@@ -154,9 +154,16 @@ def _runs(doppler_hz, center_hz, half_hz):
     valid : ndarray of bool, shape (M, n)
         Which entries are bins of the row (False: padding).
     """
-    mask = np.abs(doppler_hz[None, :] - np.asarray(center_hz, dtype=float)[:, None]) <= half_hz
+    c = np.asarray(center_hz, dtype=float)
+    n = len(doppler_hz)
+    # The exact test on a window of cells around each run (searchsorted finds
+    # it; one cell of margin each side for rounding), not on the whole axis.
+    width = min(n, int(2 * half_hz / max(doppler_hz[1] - doppler_hz[0], 1e-300)) + 4) if n > 1 else n
+    first = np.clip(np.searchsorted(doppler_hz, c - half_hz) - 1, 0, n - width)
+    cells = first[:, None] + np.arange(width)
+    mask = np.abs(doppler_hz[cells] - c[:, None]) <= half_hz
     count = mask.sum(axis=1)
-    start = np.argmax(mask, axis=1)
+    start = np.where(count > 0, first + np.argmax(mask, axis=1), 0)
     k = np.arange(max(int(count.max()), 1))
     valid = k[None, :] < count[:, None]
     index = start[:, None] + np.minimum(k[None, :], np.maximum(count - 1, 0)[:, None])
@@ -301,13 +308,16 @@ def split_two_echoes(spectrum, doppler_hz, f0_hz, response, window_s, span_hz=4.
         d = np.real(np.diagonal(gram, axis1=1, axis2=2))
         # Only the pairs i < j far enough apart (two echoes, not one) are
         # evaluated, in row-major order: the first best is the pair.
-        pi, pj = _pair_candidates(n_grid, 2.0 * span_hz / (n_grid - 1), _MIN_APART_HZ)
-        gp = gram[:, pi, pj]
-        dd = d[:, pi] * d[:, pj]
+        # (np.take along an axis: the same elements as fancy indexing, 2-3x faster)
+        pi, pj, pij = _pair_candidates(n_grid, 2.0 * span_hz / (n_grid - 1), _MIN_APART_HZ)
+        gp = np.take(gram.reshape(len(s), -1), pij, axis=1)
+        di, dj = np.take(d, pi, axis=1), np.take(d, pj, axis=1)
+        dd = di * dj
         det = dd - (gp.real ** 2 + gp.imag ** 2)
-        ok = ((f[:, pj] - f[:, pi]) > _MIN_APART_HZ) & (det > 1e-9 * dd)
-        gsi, gsj = gs[:, pi], gs[:, pj]
-        expl = (d[:, pj] * np.abs(gsi) ** 2 + d[:, pi] * np.abs(gsj) ** 2
+        ok = ((np.take(f, pj, axis=1) - np.take(f, pi, axis=1)) > _MIN_APART_HZ) & (det > 1e-9 * dd)
+        gsi, gsj = np.take(gs, pi, axis=1), np.take(gs, pj, axis=1)
+        gs2 = np.abs(gs) ** 2
+        expl = (dj * np.take(gs2, pi, axis=1) + di * np.take(gs2, pj, axis=1)
                 - 2 * np.real(np.conj(gsi) * gp * gsj)) / np.where(ok, det, 1.0)
         expl = np.where(ok, expl, -np.inf)
         best = np.argmax(expl, axis=1) if len(pi) else np.zeros(len(s), dtype=int)
@@ -339,12 +349,39 @@ def _pair_candidates(n_grid, step_hz, min_apart_hz):
     """Index pairs ``i < j`` (row-major) of a grid of ``n_grid`` points
     ``step_hz`` apart that may be more than ``min_apart_hz`` apart: those at
     least ``min_apart_hz`` apart up to rounding, which the exact test on the
-    grid's values then decides (the same pairs as testing every pair)."""
+    grid's values then decides (the same pairs as testing every pair);
+    and their flat indices ``i n_grid + j``."""
     k = np.arange(n_grid)
     far = (k[None, :] - k[:, None]) * step_hz >= min_apart_hz * (1 - 1e-6) - 1e-12
     far &= k[None, :] > k[:, None]
     pi, pj = np.nonzero(far)
-    return pi, pj
+    return pi, pj, pi * n_grid + pj
+
+
+def median_rows(values):
+    """``np.median(values, axis=-1)``, the same numbers, at a seventh of the cost.
+
+    One partition at the upper middle cell: the lower middle value is then
+    the largest of the cells before it (``np.median`` partitions at several
+    cells, which NumPy does 7x slower on 4096 cells, and its NaN check
+    imports ``numpy.ma``, 0.05-0.1 s in every worker process).
+
+    Parameters
+    ----------
+    values : ndarray, shape (..., n), float
+
+    Returns
+    -------
+    ndarray, shape (...)
+        The middle value (n odd) or the mean of the two middle values (n
+        even); NaN where a row holds a NaN.
+    """
+    a = np.asarray(values, dtype=float)
+    n = a.shape[-1]
+    k = n // 2
+    part = np.partition(a, k, axis=-1)
+    mid = part[..., k] if n % 2 else (part[..., :k].max(axis=-1) + part[..., k]) / 2
+    return np.where(np.isnan(a).any(axis=-1), np.nan, mid)
 
 
 def local_peak_mask(power, mask):
@@ -427,7 +464,7 @@ def find_candidates_batch(doppler_hz, power, config, spectrum=None, response=Non
     # of every cell whose training cells reach it (masking slow targets):
     # the CFAR sees the median there instead.
     p_cfar = np.array(power, dtype=float)
-    p_cfar[:, np.abs(doppler_hz) < c.zero_doppler_exclusion_hz] = np.median(p_cfar, axis=1)[:, None]
+    p_cfar[:, np.abs(doppler_hz) < c.zero_doppler_exclusion_hz] = median_rows(p_cfar)[:, None]
     detected, noise = ca_cfar(p_cfar, c.cfar_gamma, C, G, circular=True, mode=c.cfar_mode)
     rows, peaks = np.nonzero(local_peak_mask(p_cfar, detected))
     if peaks.size == 0:

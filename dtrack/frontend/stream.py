@@ -39,7 +39,7 @@ from dtrack.frontend.caf import block_caf, fft_length, taper_window
 from dtrack.frontend.cancel import (block_lag_products_ext, cancelled_block_products, column_set, edge_correction,
                                     edge_corrections, normal_equations_from_blocks, solve_weights)
 from dtrack.frontend.config import FrontendConfig
-from dtrack.frontend.detect import TaperResponse, find_candidates_batch
+from dtrack.frontend.detect import TaperResponse, find_candidates_batch, median_rows
 from dtrack.frontend.kalman import (DopplerTracker, adaptive_q_hz2_s3, measurement_sigma_hz, rts_smooth,
                                     window_mean_correction_hz)
 from dtrack.io.capture import Capture, read_capture
@@ -221,7 +221,7 @@ class ReceiverFrontend:
         found = find_candidates_batch(self.doppler, power, self.c, np.stack([sp for _, sp in spectra]),
                                       self.response)
         noise = np.stack([nz for _, _, nz in found])
-        floor = np.median(noise, axis=1)
+        floor = median_rows(noise)
         p_span = np.maximum(power[:, self.span], 1e-300)
         span_db = (10 * np.log10(p_span / floor[:, None])).astype(np.float32)
         snr_span = (10 * np.log10(p_span / noise[:, self.span])).astype(np.float32)
@@ -248,7 +248,8 @@ class ReceiverFrontend:
         p = X[:, taps]
         w = _solve_batch(A, p)
         qs = np.stack([wi[0] for wi in wins])                      # (n, W, K)
-        z = np.stack([wi[1][:, 0] for wi in wins]) - np.matmul(qs[:, :, taps], w[:, :, None])[:, :, 0]
+        cols = qs if len(taps) == qs.shape[-1] else qs[:, :, taps]   # plain ECA: taps are 0..K-1, no copy
+        z = np.stack([wi[1][:, 0] for wi in wins]) - np.matmul(cols, w[:, :, None])[:, :, 0]
         spec = np.fft.fftshift(np.fft.fft(z * self.taper, n=self.nfft, axis=-1), axes=-1)
         power = spec.real ** 2 + spec.imag ** 2
         return list(zip(power, spec))
