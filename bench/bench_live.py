@@ -62,6 +62,7 @@ class _Reader(threading.Thread):
         super().__init__(daemon=True)
         self.port = port
         self.latency_s, self.server_latency_s, self.updates = [], [], 0
+        self.points = []
         self.stop = threading.Event()
 
     def run(self):
@@ -83,6 +84,8 @@ class _Reader(threading.Thread):
                     if ev["type"] == "track" and ev.get("arrival_unix"):
                         self.latency_s.append(now - ev["arrival_unix"])
                         self.server_latency_s.append(ev["emitted_unix"] - ev["arrival_unix"])
+                        self.points.append([ev.get("t_s"), ev.get("batch_t_s"), ev.get("step_ms"),
+                                            now - ev["arrival_unix"], ev["emitted_unix"] - ev["arrival_unix"]])
 
 
 def _rss_mb(pid):
@@ -181,7 +184,8 @@ def main(argv=None):
         "latency_p50_s": float(np.percentile(lat, 50)) if len(lat) else None,
         "latency_p99_s": float(np.percentile(lat, 99)) if len(lat) else None,
         "server_latency_p99_s": float(np.percentile(srv, 99)) if len(srv) else None,
-        "load_average": os.getloadavg()}, indent=2))
+        "load_average": os.getloadavg(),
+        "points": reader.points}, indent=2))
     return 0
 
 

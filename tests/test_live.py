@@ -181,3 +181,45 @@ def test_session_replays_to_the_same_track(capture, tmp_path, listen, publish, l
         if pub is not None:
             pub.close()
         live.close()
+
+
+def _sse_updates(port, n_updates, timeout_s):
+    """The first ``n_updates`` update messages of /events (each a list of events)."""
+    import http.client
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=timeout_s)
+    conn.request("GET", "/events")
+    resp = conn.getresponse()
+    event, out = None, []
+    while len(out) < n_updates:
+        line = resp.readline().decode().rstrip("\n")
+        if line.startswith("event:"):
+            event = line.split(":", 1)[1].strip()
+        elif line.startswith("data:") and event == "update":
+            out.append(json.loads(line[5:]))
+    conn.close()
+    return out
+
+
+def test_a_track_point_is_pushed_at_once_with_what_waited():
+    """With a push period of 1000 s, a track point still reaches the page at once (the
+    connection's 20 s timeout would fail otherwise), and the frame added before it rides along."""
+    import threading
+    from dtrack.live.server import PageServer
+    from dtrack.live.state import PageState
+
+    state = PageState({"receivers": [], "illuminators": []})
+    server = PageServer(state, push_hz=1e-3).start()
+    try:
+        got = {}
+        reader = threading.Thread(target=lambda: got.update(u=_sse_updates(server.port, 1, 20.0)), daemon=True)
+        reader.start()
+        while server.clients == 0:
+            reader.join(0.01)
+        state.add_frame({"t_s": 1.0, "k": 0, "rx": {}})
+        state.add_track({"t_s": 1.0, "p": [1.0, 2.0], "v": [0.0, 0.0], "cov": [[1, 0], [0, 1]], "target": 0})
+        reader.join(20.0)
+        assert "u" in got, "no update within 20 s: the track point waited for the push period"
+        kinds = [e["type"] for e in got["u"][0]]
+        assert kinds == ["frame", "track"] and got["u"][0][1]["p"] == [1.0, 2.0]
+    finally:
+        server.stop()

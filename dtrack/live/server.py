@@ -7,8 +7,10 @@ aiohttp (asyncio) on a thread of its own, on localhost only:
 - ``GET /static/NAME``: its script and style;
 - ``GET /events``: server-sent events: first ``init`` (the site, the axes and
   the history so far), then every event of the :class:`~dtrack.live.state.PageState`
-  as one ``update`` message at most every ``1 / push_hz`` seconds (default
-  10 Hz; the instants come at 20 Hz);
+  in ``update`` messages: at once when a track point is added (the latency
+  that matters is to the track point), otherwise every ``1 / push_hz``
+  seconds (default 10 Hz; the instants come at 20 Hz), each message carrying
+  every event since the last one;
 - ``GET /state.json``: the latest of everything (for scripts and tests).
 
 Map tiles are optional and off (``tiles_url``: an XYZ template the page may
@@ -43,7 +45,8 @@ class PageServer:
     port : int
         0 picks a free port (see :attr:`url` after :meth:`start`).
     push_hz : float
-        Update messages per second at most.
+        Update messages per second when no track point comes (waterfall
+        frames and status ride along); a track point is pushed at once.
     tiles_url : str, optional
         XYZ tile template (``https://.../{z}/{x}/{y}.png``); off by default.
     """
@@ -61,6 +64,7 @@ class PageServer:
         self._thread = None
         self._ready = threading.Event()
         self._stopping = None
+        self._wake = None            # asyncio.Event set (and replaced) when a track point is added
         self.error = None
         self.clients = 0
 
@@ -76,8 +80,10 @@ class PageServer:
         return self
 
     def stop(self):
+        self.state.unsubscribe(self._on_event)
         if self._loop is not None and self._stopping is not None:
             self._loop.call_soon_threadsafe(self._stopping.set)
+            self._loop.call_soon_threadsafe(self._wake_pages)
         if self._thread is not None:
             self._thread.join(5)
 
@@ -105,9 +111,25 @@ class PageServer:
         self.port = site._server.sockets[0].getsockname()[1]
         self._loop = asyncio.get_running_loop()
         self._stopping = asyncio.Event()
+        self._wake = asyncio.Event()
+        self.state.subscribe(self._on_event)
         self._ready.set()
         await self._stopping.wait()
         await self._runner.cleanup()
+
+    def _on_event(self, kind: str):
+        """Called by the state's writers (other threads) after each new event."""
+        loop = self._loop
+        if kind == "track" and loop is not None:
+            try:
+                loop.call_soon_threadsafe(self._wake_pages)
+            except RuntimeError:      # the loop closed while stopping
+                pass
+
+    def _wake_pages(self):
+        """Wake every page's push loop (a broadcast: the event is replaced for the next one)."""
+        wake, self._wake = self._wake, asyncio.Event()
+        wake.set()
 
     async def _index(self, request):
         from aiohttp import web
@@ -135,15 +157,18 @@ class PageServer:
         await resp.prepare(request)
         self.clients += 1
         try:
+            wake = self._wake           # before the history: a point added after it wakes the first wait
             init = self.state.init_event()
             await resp.write(f"event: init\ndata: {json.dumps(init)}\n\n".encode())
             seq = init["seq"]
             while not self._stopping.is_set():
                 try:
-                    await asyncio.wait_for(self._stopping.wait(), self.push_s)
-                    break
+                    await asyncio.wait_for(wake.wait(), self.push_s)
                 except asyncio.TimeoutError:
                     pass
+                if self._stopping.is_set():
+                    break
+                wake = self._wake       # taken before reading: a point added after it wakes the next wait
                 events = self.state.events_after(seq)
                 if events:
                     seq = events[-1]["seq"]

@@ -432,7 +432,8 @@ class LiveSession:
                 arrival = payload.get("arrival_ns") or 0
                 point = {"t_s": payload["t_s"], "p": payload["p"], "v": payload["v"], "cov": payload["cov"],
                          "target": 0, "arrival_unix": arrival / 1e9 if arrival else None,
-                         "emitted_unix": time.time()}
+                         "emitted_unix": time.time(), "step_ms": payload.get("step_ms"),
+                         "batch_t_s": payload.get("batch_t_s")}
                 if arrival:
                     self.latencies_s.append(point["emitted_unix"] - arrival / 1e9)
                     del self.latencies_s[:-5000]

@@ -17,7 +17,9 @@ Events (JSON objects, ``seq`` ascending):
 - ``track``: a causal estimate: ``t_s``, ``p`` (ENU m), ``v``, ``cov``
   (position covariance, m^2), ``target`` (0: the drone), ``arrival_unix`` (wall
   clock when the instant's last sample arrived; the page's latency is its
-  receive time minus this);
+  receive time minus this), ``emitted_unix`` (when the session got it from
+  the tracker), ``step_ms`` (the tracker's time from the batch's push to the
+  point) and ``batch_t_s`` (the instant of the batch that emitted it);
 - ``axis``: a receiver's waterfall bins (``doppler_hz``), once its front end starts;
 - ``status``: receivers (state, SNR, drop counts), trustworthy and why,
   front-end real-time factor, latency.
@@ -69,6 +71,19 @@ class PageState:
         self._status = {"seq": 0, "type": "status"}
         self._axes = []              # one "axis" event per receiver (a page that connected earlier needs it)
         self.finished = False
+        self._listeners = []         # called with each new event's type, outside the lock
+
+    def subscribe(self, listener):
+        """Call ``listener(event_type)`` after each new event (from the writer's thread)."""
+        self._listeners.append(listener)
+
+    def unsubscribe(self, listener):
+        if listener in self._listeners:
+            self._listeners.remove(listener)
+
+    def _tell(self, kind: str):
+        for listener in list(self._listeners):
+            listener(kind)
 
     def _next(self, event: dict) -> dict:
         self._seq += 1
@@ -91,6 +106,7 @@ class PageState:
         with self._lock:
             self._tracks.append(self._next({"type": "track", **point}))
             self._lock.notify_all()
+        self._tell("track")
 
     def set_status(self, status: dict):
         with self._lock:
