@@ -143,6 +143,7 @@ def _final_outputs(site, config, batches, out: Path, case_dir) -> dict:
     """track.csv, track_online.csv, summary.json (and geojson) as ``dtrack track`` writes them."""
     from dtrack.backend.tracker import track_measurements
     from dtrack.io.geojson import write_geojson
+    from dtrack.io.outputs import OutputSet
     from dtrack.io.tables import write_track
     from dtrack.pipeline import json_default, run_summary
     from dtrack.io.atomic import write_text_atomic
@@ -151,14 +152,16 @@ def _final_outputs(site, config, batches, out: Path, case_dir) -> dict:
     if not measured:
         return {"trustworthy": False, "why": ["no Doppler measurements"]}
     result = track_measurements(site, iter(measured), config)
-    out.mkdir(parents=True, exist_ok=True)
-    write_track(out / "track.csv", result.track)
-    if result.online is not None:
-        write_track(out / "track_online.csv", result.causal_track)
     summary = run_summary(result, config, Path(case_dir), True)
-    if site.origin is not None:
-        write_geojson(out / "track.geojson", site, result.track)
-    write_text_atomic(out / "summary.json", json.dumps(summary, indent=2, default=json_default) + "\n")
+    # one set, as dtrack track writes it: a failure or a kill part-way leaves none of it in OUT
+    with OutputSet(out) as outputs:
+        write_track(outputs.path("track.csv"), result.track)
+        if result.online is not None:
+            write_track(outputs.path("track_online.csv"), result.causal_track)
+        if site.origin is not None:
+            write_geojson(outputs.path("track.geojson"), site, result.track)
+        write_text_atomic(outputs.path("summary.json"),
+                          json.dumps(summary, indent=2, default=json_default) + "\n")
     return json.loads(json.dumps(summary, default=json_default))
 
 
