@@ -43,6 +43,7 @@ filtered state is the online output; :func:`rts_smooth` gives the batch
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -69,10 +70,12 @@ class AdaptiveRateNoise:
         self.m = (1.0 - self.a) * self.m + self.a * min(float(nis), 4.0 * self.max_scale)
 
 
-def adaptive_q_hz2_s3(t_s, z_hz, sigma_hz, config, x0, P0):
+def adaptive_q_hz2_s3(t_s, z_hz, sigma_hz, config, x0, P0, ambiguous=None):
     """Per-instant process noise ``q`` (n,) of the adaptive forward filter on
     ``z_hz`` (NaN: miss), the law of :class:`DopplerTracker`; ``q[k]`` drives
-    the transition into instant ``k``.  For :func:`rts_smooth`."""
+    the transition into instant ``k``.  ``ambiguous`` (n,) bool: detections
+    that do not adapt the noise (taken during a crossing).  For
+    :func:`rts_smooth`."""
     c = config
     noise = AdaptiveRateNoise(c.hop_s, c.track_q_adapt_s, c.track_q_max_scale)
     n = len(t_s)
@@ -86,7 +89,8 @@ def adaptive_q_hz2_s3(t_s, z_hz, sigma_hz, config, x0, P0):
         if np.isfinite(z_hz[k]):
             S = P[0, 0] + sigma_hz[k] ** 2
             nu = z_hz[k] - x[0]
-            noise.update(nu * nu / S)
+            if ambiguous is None or not ambiguous[k]:
+                noise.update(nu * nu / S)
             K = P[:, 0] / S
             x = x + K * nu
             P = P - np.outer(K, P[0])
@@ -136,6 +140,13 @@ def measurement_sigma_hz(snr_db, window_s, scale=1.5, floor_hz=0.05):
     """
     snr = 10.0 ** (np.asarray(snr_db, dtype=float) / 10.0)
     return np.maximum(scale * np.sqrt(3.0) / (np.pi * window_s * np.sqrt(np.maximum(snr, 1e-3))), floor_hz)
+
+
+def ambiguous_sigma_hz(sigma_hz, config):
+    """Sigma of a detection taken while two echoes are unresolved: at least
+    half the crossing width (``crossing_hz / 2``), since a merged peak lies
+    anywhere between the two echoes."""
+    return np.maximum(sigma_hz, 0.5 * config.crossing_hz)
 
 
 def kalman_filter(t_s, z_hz, sigma_hz, q_hz2_s3, x0, P0):
@@ -189,6 +200,7 @@ class _Tentative:
     f_hz: list = field(default_factory=list)
     snr_db: list = field(default_factory=list)
     concurrent: int = 0     # instants it was seen while the track was updated
+    held_s: float = -np.inf  # last instant it was kept through a crossing without a detection
 
     def rate(self):
         """Doppler rate over the last few detections, Hz/s."""
@@ -202,6 +214,16 @@ class _Tentative:
         rate = (self.f_hz[-1] - self.f_hz[-2]) / (self.t_s[-1] - self.t_s[-2])
         return self.f_hz[-1] + rate * (t - self.t_s[-1]), rate
 
+    def predict_fitted(self, t):
+        """Doppler at ``t`` from the straight line fitted to the last six
+        detections: steadier than :meth:`predict` where a detection is off
+        by a hertz or two (a peak merged with another echo's)."""
+        if len(self.t_s) < 3:
+            return self.predict(t)[0]
+        ts = np.asarray(self.t_s[-6:])
+        rate, f0 = np.polyfit(ts - ts[-1], self.f_hz[-6:], 1)
+        return float(f0 + rate * (t - ts[-1]))
+
 
 @dataclass
 class TrackStep:
@@ -211,7 +233,9 @@ class TrackStep:
     ``filtered_hz``: the causal estimate after it (NaN when not tracking);
     ``track``: id of the confirmed track (-1 when none);
     ``confirmed``: detections ``(t_s, f_hz, snr_db)`` of a track confirmed at
-    this instant (its tentative history, earlier instants included).
+    this instant (its tentative history, earlier instants included);
+    ``ambiguous``: the detection was taken while another mover's echo was
+    within ``crossing_hz`` (its sigma is :func:`ambiguous_sigma_hz`).
     """
 
     t_s: float
@@ -220,6 +244,7 @@ class TrackStep:
     filtered_hz: float = np.nan
     track: int = -1
     confirmed: tuple = ()
+    ambiguous: bool = False
 
 
 class DopplerTracker:
@@ -245,12 +270,14 @@ class DopplerTracker:
         return float(measurement_sigma_hz(snr_db, self.c.window_s, self.c.meas_sigma_scale,
                                           self.c.meas_sigma_floor_hz))
 
-    def _update(self, z, snr_db):
-        s2 = self._sigma(snr_db) ** 2
+    def _update(self, z, snr_db, ambiguous=False):
+        s = self._sigma(snr_db)
+        s2 = (float(ambiguous_sigma_hz(s, self.c)) if ambiguous else s) ** 2
         S = self.P[0, 0] + s2
         K = self.P[:, 0] / S
         nu = z - self.x[0]
-        self.noise.update(nu * nu / S)
+        if not ambiguous:
+            self.noise.update(nu * nu / S)
         self.x = self.x + K * nu
         self.P = self.P - np.outer(K, self.P[0])
 
@@ -264,6 +291,7 @@ class DopplerTracker:
         cand_snr_db = np.asarray(cand_snr_db, dtype=float)
         claims = self._claims(t_s, cand_hz)
         used = np.zeros(len(cand_hz), dtype=bool)
+        held = []           # movers kept through a crossing without a detection of their own
         if self.x is not None:
             F, Q = transition(t_s - self.t_last, self._q())
             self.x, self.P = F @ self.x, F @ self.P @ F.T + Q
@@ -281,23 +309,44 @@ class DopplerTracker:
                     for j, tent in claims.items():
                         lone[j] = len(tent.t_s) < 2
                     eligible &= ~lone
+                # Another established mover predicted near the track: the two
+                # are associated jointly, not the mover first (module doc).
+                # (Only while the track is fresh: a track coasting through a
+                # masked stretch predicts too loosely to win a peak from a mover.)
+                fresh = t_s - self.t_update <= 2 * c.hop_s + 1e-9
+                near = self._contenders(t_s) if c.crossing_hz > 0 and fresh else []
+                for tent, _ in near:
+                    claims = {j: t for j, t in claims.items() if t is not tent}
                 # A detection that continues another established mover whose
                 # Doppler rate the drone cannot have is not the drone's.
                 for j, tent in claims.items():
-                    other = tent.concurrent >= 2 or abs(tent.rate() - self.x[1]) > c.max_doppler_rate_hz_s / 2
-                    if len(tent.t_s) >= c.confirm_hits and other:
+                    if self._is_other(tent):
                         eligible[j] = False
-                inside = np.flatnonzero(eligible)
-                if inside.size:
-                    j = inside[np.argmin(np.abs(nu[inside]) / np.sqrt(S[inside]))]
-                    self._update(cand_hz[j], cand_snr_db[j])
-                    self.t_update = t_s
-                    out.f_hz, out.snr_db = float(cand_hz[j]), float(cand_snr_db[j])
-                    used[j] = True
+                if near:
+                    j, crossing, got = self._joint(cand_hz, s, eligible, claims, near)
+                    for jj, tent in got:
+                        if jj is not None:
+                            claims[jj] = tent
+                        elif crossing:
+                            # unresolved from the track's echo: the mover lives on
+                            held.append(tent)
+                    if j is not None:
+                        self._update(cand_hz[j], cand_snr_db[j], ambiguous=crossing)
+                        self.t_update = t_s
+                        out.f_hz, out.snr_db, out.ambiguous = float(cand_hz[j]), float(cand_snr_db[j]), crossing
+                        used[j] = True
+                else:
+                    inside = np.flatnonzero(eligible)
+                    if inside.size:
+                        j = inside[np.argmin(np.abs(nu[inside]) / np.sqrt(S[inside]))]
+                        self._update(cand_hz[j], cand_snr_db[j])
+                        self.t_update = t_s
+                        out.f_hz, out.snr_db = float(cand_hz[j]), float(cand_snr_db[j])
+                        used[j] = True
             if t_s - self.t_update > c.coast_max_s + 1e-9:
                 self.last_lost = (self.t_last, self.x.copy())
                 self.x = None
-        self._update_tentatives(t_s, cand_hz, cand_snr_db, claims, used, bool(used.any()))
+        self._update_tentatives(t_s, cand_hz, cand_snr_db, claims, used, bool(used.any()), held)
         if self.x is not None:
             coast = t_s - self.t_update
             if not used.any() and c.reacquire_coast_s > 0 and coast >= c.reacquire_coast_s - 1e-9:
@@ -305,7 +354,7 @@ class DopplerTracker:
                 # reach of the prediction is the drone, re-acquired now.
                 gate = min(c.gate_sigma * np.sqrt(self.P[0, 0]) + c.gate_min_hz,
                            c.gate_max_hz + c.max_doppler_rate_hz_s / 2 * coast)
-                step = self._confirm(TrackStep(float(t_s)), t_s, near=(float(self.x[0]), gate))
+                step = self._confirm(TrackStep(float(t_s)), t_s, near=(float(self.x[0]), gate, float(self.x[1])))
                 if step.track >= 0:
                     return step
             out.filtered_hz = float(self.x[0]) if np.isfinite(out.f_hz) else np.nan
@@ -313,11 +362,80 @@ class DopplerTracker:
             return out
         return self._confirm(out, t_s)
 
+    def _is_other(self, tent) -> bool:
+        """An established tentative that is another mover: seen while the
+        track was updated, or with a Doppler rate the track cannot have."""
+        c = self.c
+        return len(tent.t_s) >= c.confirm_hits and (
+            tent.concurrent >= 2 or abs(tent.rate() - self.x[1]) > c.max_doppler_rate_hz_s / 2)
+
+    def _contenders(self, t_s):
+        """Other movers (:meth:`_is_other`) predicted within ``2 crossing_hz``
+        of the track's prediction: ``[(tentative, predicted Doppler)]``."""
+        out = []
+        for tent in self.tentatives:
+            if self._is_other(tent):
+                pred = tent.predict_fitted(t_s)
+                if abs(pred - self.x[0]) <= 2.0 * self.c.crossing_hz:
+                    out.append((tent, pred))
+        return out
+
+    def _joint(self, cand_hz, sigma_hz, eligible, claims, near):
+        r"""Global nearest neighbour of the track and the movers ``near`` it.
+
+        Every assignment of distinct candidates (or none) to the track and to
+        each mover is scored by
+
+        .. math::  \sum_i \min(\nu_i^2 / S_i,\ g^2),
+
+        ``g = gate_sigma``; the track's ``S = P_ff + sigma^2`` (the ambiguous
+        sigma, :func:`ambiguous_sigma_hz`, while a mover is predicted within
+        ``crossing_hz``), a mover's ``S = (init_gate_hz / g)^2`` around its
+        fitted line (:meth:`_Tentative.predict_fitted`).  Candidates outside
+        a gate, or claimed by other tentatives, are not offered.  A merged
+        peak goes to one of them, never to both: the track does not learn
+        from a peak that another mover explains.
+
+        Returns
+        -------
+        j : int or None
+            The track's candidate.
+        crossing : bool
+            A mover is predicted within ``crossing_hz`` of the track.
+        got : list of (int or None, _Tentative)
+            Each mover's candidate.
+        """
+        c = self.c
+        g2 = c.gate_sigma ** 2
+        crossing = any(abs(pred - self.x[0]) <= c.crossing_hz for _, pred in near)
+        sig = ambiguous_sigma_hz(sigma_hz, c) if crossing else sigma_hz
+        d_track = (cand_hz - self.x[0]) ** 2 / (self.P[0, 0] + sig ** 2)
+        options = [[None] + [int(j) for j in np.flatnonzero(eligible)]]
+        costs = [{None: g2, **{j: min(d_track[j], g2) for j in options[0][1:]}}]
+        s_mover = c.init_gate_hz / c.gate_sigma
+        free = np.ones(len(cand_hz), dtype=bool)
+        free[list(claims)] = False
+        for _, pred in near:
+            d = (cand_hz - pred) ** 2 / s_mover ** 2
+            js = [int(j) for j in np.flatnonzero(free & (d <= g2))]
+            options.append([None] + js)
+            costs.append({None: g2, **{j: d[j] for j in js}})
+        best, best_cost = None, np.inf
+        for combo in itertools.product(*options):
+            taken = [j for j in combo if j is not None]
+            if len(set(taken)) < len(taken):
+                continue
+            cost = sum(cs[j] for cs, j in zip(costs, combo))
+            if cost < best_cost - 1e-12:
+                best, best_cost = combo, cost
+        return best[0], crossing, [(j, tent) for j, (tent, _) in zip(best[1:], near)]
+
     def _claims(self, t_s, cand_hz):
         """Nearest candidate of each live tentative (within ``init_gate_hz``)."""
         claims = {}
         taken = np.zeros(len(cand_hz), dtype=bool)
-        self.tentatives = [t for t in self.tentatives if t_s - t.t_s[-1] <= self.c.hop_s * 1.5 + 1e-9]
+        self.tentatives = [t for t in self.tentatives
+                           if t_s - max(t.t_s[-1], t.held_s) <= self.c.hop_s * 1.5 + 1e-9]
         for tent in sorted(self.tentatives, key=lambda t: -len(t.t_s)):
             pred, _ = tent.predict(t_s)
             free = np.flatnonzero(~taken & (np.abs(cand_hz - pred) <= self.c.init_gate_hz))
@@ -327,8 +445,10 @@ class DopplerTracker:
                 claims[j] = tent
         return claims
 
-    def _update_tentatives(self, t_s, cand_hz, cand_snr_db, claims, used, track_updated=False):
-        survivors = []
+    def _update_tentatives(self, t_s, cand_hz, cand_snr_db, claims, used, track_updated=False, held=()):
+        survivors = [tent for tent in held if t_s - tent.t_s[-1] <= self.c.coast_max_s + 1e-9]
+        for tent in survivors:
+            tent.held_s = float(t_s)
         for j, tent in claims.items():
             if used[j]:
                 continue
@@ -344,9 +464,11 @@ class DopplerTracker:
         self.tentatives = survivors
 
     def _confirm(self, out, t_s, near=None):
-        """Start a track from the best ready tentative; ``near = (f, gate)``
-        restricts it to tentatives within ``gate`` of ``f`` (re-acquisition
-        while coasting)."""
+        """Start a track from the best ready tentative; ``near = (f, gate,
+        rate)`` restricts it to tentatives within ``gate`` of ``f`` whose
+        Doppler rate is within ``max_doppler_rate_hz_s / 2`` of ``rate``
+        (re-acquisition while coasting: the association's test of another
+        mover)."""
         c = self.c
         ready = []
         for tent in self.tentatives:
@@ -356,7 +478,8 @@ class DopplerTracker:
                 if abs(rate) <= c.max_doppler_rate_hz_s:
                     ready.append((tent, rate))
         if near is not None:
-            ready = [(tent, rate) for tent, rate in ready if abs(tent.f_hz[-1] - near[0]) <= near[1]]
+            ready = [(tent, rate) for tent, rate in ready if abs(tent.f_hz[-1] - near[0]) <= near[1]
+                     and abs(rate - near[2]) <= c.max_doppler_rate_hz_s / 2]
             ready.sort(key=lambda tr: abs(tr[0].f_hz[-1] - near[0]))
             ready = ready[:1]
         elif self.last_lost is not None:

@@ -40,8 +40,8 @@ from dtrack.frontend.cancel import (block_lag_products_ext, cancelled_block_prod
                                     edge_corrections, normal_equations_from_blocks, solve_weights)
 from dtrack.frontend.config import FrontendConfig
 from dtrack.frontend.detect import TaperResponse, find_candidates_batch
-from dtrack.frontend.kalman import (DopplerTracker, adaptive_q_hz2_s3, measurement_sigma_hz, rts_smooth,
-                                    window_mean_correction_hz)
+from dtrack.frontend.kalman import (DopplerTracker, adaptive_q_hz2_s3, ambiguous_sigma_hz, measurement_sigma_hz,
+                                    rts_smooth, window_mean_correction_hz)
 from dtrack.io.capture import Capture, read_capture
 from dtrack.types import Detections, DopplerMeasurements, MeasurementBatch
 
@@ -503,9 +503,9 @@ def _smooth_receiver(config, steps, results_by_t):
             continue
         rows = tracks.setdefault(st.track, {})
         for t, f, s in st.confirmed:
-            rows[round(t, 9)] = (t, f, s)
+            rows[round(t, 9)] = (t, f, s, False)
         if np.isfinite(st.f_hz):
-            rows[round(st.t_s, 9)] = (st.t_s, st.f_hz, st.snr_db)
+            rows[round(st.t_s, 9)] = (st.t_s, st.f_hz, st.snr_db, st.ambiguous)
     for track_id, rows in tracks.items():
         items = sorted(rows.values())
         t_meas = np.array([r[0] for r in items])
@@ -515,12 +515,16 @@ def _smooth_receiver(config, steps, results_by_t):
         snr = np.full(len(t_all), np.nan)
         z[grid] = [r[1] for r in items]
         snr[grid] = [r[2] for r in items]
+        ambiguous = np.zeros(len(t_all), dtype=bool)
+        ambiguous[grid] = [r[3] for r in items]
         sigma = np.where(np.isfinite(snr), measurement_sigma_hz(np.nan_to_num(snr, nan=0.0), c.window_s,
                                                                 c.meas_sigma_scale, c.meas_sigma_floor_hz), 1.0)
+        # detections taken while another echo was unresolved from the drone's (kalman.DopplerTracker)
+        sigma = np.where(ambiguous, ambiguous_sigma_hz(sigma, c), sigma)
         rate0 = np.polyfit(t_meas[:4], z[grid][:4], 1)[0] if len(items) >= 2 else 0.0
         x0 = np.array([z[grid[0]], rate0])
         P0 = np.diag([sigma[0] ** 2 * 4, (c.max_doppler_rate_hz_s / 2) ** 2])
-        xs, _ = rts_smooth(t_all, z, sigma, adaptive_q_hz2_s3(t_all, z, sigma, c, x0, P0), x0, P0)
+        xs, _ = rts_smooth(t_all, z, sigma, adaptive_q_hz2_s3(t_all, z, sigma, c, x0, P0, ambiguous), x0, P0)
         if c.window_mean_correction:
             xs[:, 0] += window_mean_correction_hz(xs[:, 1], t_all, c.window_s, taper_window(c.taper, c.blocks_per_window))
         # Keep measured instants, and gaps short enough to fill.
