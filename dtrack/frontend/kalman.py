@@ -292,6 +292,7 @@ class DopplerTracker:
         claims = self._claims(t_s, cand_hz)
         used = np.zeros(len(cand_hz), dtype=bool)
         held = []           # movers kept through a crossing without a detection of their own
+        near = []           # other movers associated jointly with the track
         if self.x is not None:
             F, Q = transition(t_s - self.t_last, self._q())
             self.x, self.P = F @ self.x, F @ self.P @ F.T + Q
@@ -346,7 +347,16 @@ class DopplerTracker:
             if t_s - self.t_update > c.coast_max_s + 1e-9:
                 self.last_lost = (self.t_last, self.x.copy())
                 self.x = None
-        self._update_tentatives(t_s, cand_hz, cand_snr_db, claims, used, bool(used.any()), held)
+        if used.any():
+            # Peaks closer than the resolution 1/T to the track's are its echo
+            # split in two, not another mover: they start no tentative (else a
+            # duplicate "concurrent" tentative later claims the drone's echo).
+            movers = {j for j, tent in claims.items() if any(tent is t for t, _ in near)}
+            f_used = cand_hz[used][0]
+            for j in np.flatnonzero(np.abs(cand_hz - f_used) < 1.0 / c.window_s):
+                if j not in movers:
+                    used[j] = True
+        self._update_tentatives(t_s, cand_hz, cand_snr_db, claims, used, out.f_hz, held)
         if self.x is not None:
             coast = t_s - self.t_update
             if not used.any() and c.reacquire_coast_s > 0 and coast >= c.reacquire_coast_s - 1e-9:
@@ -354,7 +364,7 @@ class DopplerTracker:
                 # reach of the prediction is the drone, re-acquired now.
                 gate = min(c.gate_sigma * np.sqrt(self.P[0, 0]) + c.gate_min_hz,
                            c.gate_max_hz + c.max_doppler_rate_hz_s / 2 * coast)
-                step = self._confirm(TrackStep(float(t_s)), t_s, near=(float(self.x[0]), gate, float(self.x[1])))
+                step = self._confirm(TrackStep(float(t_s)), t_s, near=(float(self.x[0]), gate))
                 if step.track >= 0:
                     return step
             out.filtered_hz = float(self.x[0]) if np.isfinite(out.f_hz) else np.nan
@@ -445,14 +455,19 @@ class DopplerTracker:
                 claims[j] = tent
         return claims
 
-    def _update_tentatives(self, t_s, cand_hz, cand_snr_db, claims, used, track_updated=False, held=()):
+    def _update_tentatives(self, t_s, cand_hz, cand_snr_db, claims, used, f_track=np.nan, held=()):
+        """Extend the claimed tentatives, start new ones from the free
+        candidates; ``f_track``: the track's detection now (NaN: none)."""
+        track_updated = bool(np.isfinite(f_track))
         survivors = [tent for tent in held if t_s - tent.t_s[-1] <= self.c.coast_max_s + 1e-9]
         for tent in survivors:
             tent.held_s = float(t_s)
         for j, tent in claims.items():
             if used[j]:
                 continue
-            tent.concurrent += int(track_updated)
+            # seen beside the track's detection, and resolved from it (closer
+            # than crossing_hz two peaks may be one echo split in two)
+            tent.concurrent += int(track_updated and abs(cand_hz[j] - f_track) >= self.c.crossing_hz)
             tent.t_s.append(float(t_s))
             tent.f_hz.append(float(cand_hz[j]))
             tent.snr_db.append(float(cand_snr_db[j]))
@@ -464,11 +479,9 @@ class DopplerTracker:
         self.tentatives = survivors
 
     def _confirm(self, out, t_s, near=None):
-        """Start a track from the best ready tentative; ``near = (f, gate,
-        rate)`` restricts it to tentatives within ``gate`` of ``f`` whose
-        Doppler rate is within ``max_doppler_rate_hz_s / 2`` of ``rate``
-        (re-acquisition while coasting: the association's test of another
-        mover)."""
+        """Start a track from the best ready tentative; ``near = (f, gate)``
+        restricts it to tentatives within ``gate`` of ``f`` (re-acquisition
+        while coasting)."""
         c = self.c
         ready = []
         for tent in self.tentatives:
@@ -478,8 +491,7 @@ class DopplerTracker:
                 if abs(rate) <= c.max_doppler_rate_hz_s:
                     ready.append((tent, rate))
         if near is not None:
-            ready = [(tent, rate) for tent, rate in ready if abs(tent.f_hz[-1] - near[0]) <= near[1]
-                     and abs(rate - near[2]) <= c.max_doppler_rate_hz_s / 2]
+            ready = [(tent, rate) for tent, rate in ready if abs(tent.f_hz[-1] - near[0]) <= near[1]]
             ready.sort(key=lambda tr: abs(tr[0].f_hz[-1] - near[0]))
             ready = ready[:1]
         elif self.last_lost is not None:
