@@ -315,7 +315,9 @@ class DopplerTracker:
                 # (Only while the track is fresh: a track coasting through a
                 # masked stretch predicts too loosely to win a peak from a mover.)
                 fresh = t_s - self.t_update <= 2 * c.hop_s + 1e-9
-                near = self._contenders(t_s) if c.crossing_hz > 0 and fresh else []
+                movers = self._contenders(t_s) if c.crossing_hz > 0 else []
+                crossing = any(abs(pred - self.x[0]) <= c.crossing_hz for _, pred in movers)
+                near = movers if fresh else []
                 for tent, _ in near:
                     claims = {j: t for j, t in claims.items() if t is not tent}
                 # A detection that continues another established mover whose
@@ -324,11 +326,11 @@ class DopplerTracker:
                     if self._is_other(tent):
                         eligible[j] = False
                 if near:
-                    j, crossing, got = self._joint(cand_hz, s, eligible, claims, near)
+                    j, got = self._joint(cand_hz, s, eligible, claims, near, crossing)
                     for jj, tent in got:
                         if jj is not None:
                             claims[jj] = tent
-                        elif crossing:
+                        elif abs(tent.predict_fitted(t_s) - self.x[0]) <= c.crossing_hz:
                             # unresolved from the track's echo: the mover lives on
                             held.append(tent)
                     if j is not None:
@@ -340,9 +342,9 @@ class DopplerTracker:
                     inside = np.flatnonzero(eligible)
                     if inside.size:
                         j = inside[np.argmin(np.abs(nu[inside]) / np.sqrt(S[inside]))]
-                        self._update(cand_hz[j], cand_snr_db[j])
+                        self._update(cand_hz[j], cand_snr_db[j], ambiguous=crossing)
                         self.t_update = t_s
-                        out.f_hz, out.snr_db = float(cand_hz[j]), float(cand_snr_db[j])
+                        out.f_hz, out.snr_db, out.ambiguous = float(cand_hz[j]), float(cand_snr_db[j]), crossing
                         used[j] = True
             if t_s - self.t_update > c.coast_max_s + 1e-9:
                 self.last_lost = (self.t_last, self.x.copy())
@@ -390,7 +392,7 @@ class DopplerTracker:
                     out.append((tent, pred))
         return out
 
-    def _joint(self, cand_hz, sigma_hz, eligible, claims, near):
+    def _joint(self, cand_hz, sigma_hz, eligible, claims, near, crossing):
         r"""Global nearest neighbour of the track and the movers ``near`` it.
 
         Every assignment of distinct candidates (or none) to the track and to
@@ -398,28 +400,29 @@ class DopplerTracker:
 
         .. math::  \sum_i \min(\nu_i^2 / S_i,\ g^2),
 
-        ``g = gate_sigma``; the track's ``S = P_ff + sigma^2`` (the ambiguous
-        sigma, :func:`ambiguous_sigma_hz`, while a mover is predicted within
-        ``crossing_hz``), a mover's ``S = (init_gate_hz / g)^2`` around its
-        fitted line (:meth:`_Tentative.predict_fitted`).  Candidates outside
-        a gate, or claimed by other tentatives, are not offered.  A merged
-        peak goes to one of them, never to both: the track does not learn
-        from a peak that another mover explains.
+        ``g = gate_sigma``; for the track ``S = (gate / g)^2``, ``gate`` the
+        association gate (``g sqrt(P_ff + sigma^2)`` clipped to
+        ``[gate_min_hz, gate_max_hz]``; ``sigma`` the ambiguous one,
+        :func:`ambiguous_sigma_hz`, when ``crossing``: a mover is predicted
+        within ``crossing_hz``), for a mover ``S = (init_gate_hz / g)^2``
+        around its fitted line (:meth:`_Tentative.predict_fitted`).
+        Candidates outside a gate, or claimed by other tentatives, are not
+        offered.  A merged peak goes to one of them, never to both: the track
+        does not learn from a peak that another mover explains.
 
         Returns
         -------
         j : int or None
             The track's candidate.
-        crossing : bool
-            A mover is predicted within ``crossing_hz`` of the track.
         got : list of (int or None, _Tentative)
             Each mover's candidate.
         """
         c = self.c
         g2 = c.gate_sigma ** 2
-        crossing = any(abs(pred - self.x[0]) <= c.crossing_hz for _, pred in near)
         sig = ambiguous_sigma_hz(sigma_hz, c) if crossing else sigma_hz
-        d_track = (cand_hz - self.x[0]) ** 2 / (self.P[0, 0] + sig ** 2)
+        gate = np.clip(c.gate_sigma * np.sqrt(self.P[0, 0] + sig ** 2), c.gate_min_hz,
+                       max(c.gate_max_hz, c.gate_min_hz))
+        d_track = g2 * ((cand_hz - self.x[0]) / gate) ** 2
         options = [[None] + [int(j) for j in np.flatnonzero(eligible)]]
         costs = [{None: g2, **{j: min(d_track[j], g2) for j in options[0][1:]}}]
         s_mover = c.init_gate_hz / c.gate_sigma
@@ -438,7 +441,7 @@ class DopplerTracker:
             cost = sum(cs[j] for cs, j in zip(costs, combo))
             if cost < best_cost - 1e-12:
                 best, best_cost = combo, cost
-        return best[0], crossing, [(j, tent) for j, (tent, _) in zip(best[1:], near)]
+        return best[0], [(j, tent) for j, (tent, _) in zip(best[1:], near)]
 
     def _claims(self, t_s, cand_hz):
         """Nearest candidate of each live tentative (within ``init_gate_hz``)."""
