@@ -100,12 +100,12 @@ class FrontendConfig:
                                    unit="s", gt=0)
     reacquire_coast_s: float = param(0.2, "After coasting this long, a track is handed to a confirmed-quality "
                                      "tentative within reach of its prediction (0 disables).", unit="s", ge=0)
-    crossing_width: float = param(2.5, "Two echoes closer than this many 1/window_s in Doppler are not resolved "
-                                  "(Hann: about 2.5/T): while another established mover is predicted this close "
-                                  "to the track, the track and that mover are associated jointly (nearest "
-                                  "neighbour over both), the track's detections count as ambiguous (sigma at "
-                                  "least crossing_width / (2 window_s), no process-noise adaptation), and a "
-                                  "merged peak may continue both (0 disables).", unit="1/window_s", ge=0)
+    crossing_width: float = param(2.5, "Two echoes closer than this many 1/window_s in Doppler (plus half the "
+                                  "other mover's Doppler smear over the window) are not resolved (Hann: about "
+                                  "2.5/T): while another established mover is predicted this close to the track, "
+                                  "the track's detections count as ambiguous (sigma at least crossing_width / "
+                                  "(2 window_s), no process-noise adaptation) (0 disables).", unit="1/window_s",
+                                  ge=0)
     window_mean_correction: bool = param(True, "Smoothed output: add T^2 f'' (1/12 - m2) / 2 (m2 the taper's "
                                          "second moment), turning the taper-weighted mean Doppler that a CAF "
                                          "peak measures into the window mean of the contract "

@@ -36,14 +36,22 @@ all the time.  One that was seen while the track was being updated
 track nor confirmed as a new one, so a stronger mover that crosses the
 drone's Doppler, or stays while the drone hides near zero Doppler, does not
 take the track over.  For ``reacquire_s`` after a loss a new track must
-start near the lost one's extrapolation.  Its
+start near the lost one's extrapolation.
+
+Crossings: while another established mover is predicted (on the line fitted
+to its last detections) within ``crossing_hz + |fdot| T / 2`` of the track
+(unresolved: the mover's main lobe, widened by its Doppler smear over the
+window), a detection the track takes may be a merged peak or one pulled by
+the stronger echo: it is *ambiguous*, its sigma raised to at least
+``crossing_hz / 2`` (:func:`ambiguous_sigma_hz`) and it does not adapt the
+process noise, so it cannot bend the track's Doppler rate toward the other
+mover's; the smoother treats it the same way.  Its
 filtered state is the online output; :func:`rts_smooth` gives the batch
 (smoothed) output over each track's span.
 """
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -200,7 +208,6 @@ class _Tentative:
     f_hz: list = field(default_factory=list)
     snr_db: list = field(default_factory=list)
     concurrent: int = 0     # instants it was seen while the track was updated
-    held_s: float = -np.inf  # last instant it was kept through a crossing without a detection
 
     def rate(self):
         """Doppler rate over the last few detections, Hz/s."""
@@ -291,8 +298,6 @@ class DopplerTracker:
         cand_snr_db = np.asarray(cand_snr_db, dtype=float)
         claims = self._claims(t_s, cand_hz)
         used = np.zeros(len(cand_hz), dtype=bool)
-        held = []           # movers kept through a crossing without a detection of their own
-        near = []           # other movers associated jointly with the track
         if self.x is not None:
             F, Q = transition(t_s - self.t_last, self._q())
             self.x, self.P = F @ self.x, F @ self.P @ F.T + Q
@@ -310,55 +315,26 @@ class DopplerTracker:
                     for j, tent in claims.items():
                         lone[j] = len(tent.t_s) < 2
                     eligible &= ~lone
-                # Another established mover predicted near the track: the two
-                # are associated jointly, not the mover first (module doc).
-                # (Only while the track is fresh: a track coasting through a
-                # masked stretch predicts too loosely to win a peak from a mover.)
-                fresh = t_s - self.t_update <= 2 * c.hop_s + 1e-9
-                movers = self._contenders(t_s) if c.crossing_hz > 0 else []
-                crossing = any(abs(pred - self.x[0]) <= c.crossing_hz for _, pred in movers)
-                near = movers if fresh else []
-                for tent, _ in near:
-                    claims = {j: t for j, t in claims.items() if t is not tent}
                 # A detection that continues another established mover whose
                 # Doppler rate the drone cannot have is not the drone's.
                 for j, tent in claims.items():
                     if self._is_other(tent):
                         eligible[j] = False
-                if near:
-                    j, got = self._joint(cand_hz, s, eligible, claims, near, crossing)
-                    for jj, tent in got:
-                        if jj is not None:
-                            claims[jj] = tent
-                        elif abs(tent.predict_fitted(t_s) - self.x[0]) <= c.crossing_hz:
-                            # unresolved from the track's echo: the mover lives on
-                            held.append(tent)
-                    if j is not None:
-                        self._update(cand_hz[j], cand_snr_db[j], ambiguous=crossing)
-                        self.t_update = t_s
-                        out.f_hz, out.snr_db, out.ambiguous = float(cand_hz[j]), float(cand_snr_db[j]), crossing
-                        used[j] = True
-                else:
-                    inside = np.flatnonzero(eligible)
-                    if inside.size:
-                        j = inside[np.argmin(np.abs(nu[inside]) / np.sqrt(S[inside]))]
-                        self._update(cand_hz[j], cand_snr_db[j], ambiguous=crossing)
-                        self.t_update = t_s
-                        out.f_hz, out.snr_db, out.ambiguous = float(cand_hz[j]), float(cand_snr_db[j]), crossing
-                        used[j] = True
+                # Another mover's echo unresolved from the track's: the
+                # detection may be a merged or pulled peak (module doc).
+                crossing = c.crossing_hz > 0 and any(
+                    abs(pred - self.x[0]) <= self._unresolved_hz(tent) for tent, pred in self._others_predicted(t_s))
+                inside = np.flatnonzero(eligible)
+                if inside.size:
+                    j = inside[np.argmin(np.abs(nu[inside]) / np.sqrt(S[inside]))]
+                    self._update(cand_hz[j], cand_snr_db[j], ambiguous=crossing)
+                    self.t_update = t_s
+                    out.f_hz, out.snr_db, out.ambiguous = float(cand_hz[j]), float(cand_snr_db[j]), crossing
+                    used[j] = True
             if t_s - self.t_update > c.coast_max_s + 1e-9:
                 self.last_lost = (self.t_last, self.x.copy())
                 self.x = None
-        if used.any():
-            # Peaks closer than the resolution 1/T to the track's are its echo
-            # split in two, not another mover: they start no tentative (else a
-            # duplicate "concurrent" tentative later claims the drone's echo).
-            movers = {j for j, tent in claims.items() if any(tent is t for t, _ in near)}
-            f_used = cand_hz[used][0]
-            for j in np.flatnonzero(np.abs(cand_hz - f_used) < 1.0 / c.window_s):
-                if j not in movers:
-                    used[j] = True
-        self._update_tentatives(t_s, cand_hz, cand_snr_db, claims, used, out.f_hz, held)
+        self._update_tentatives(t_s, cand_hz, cand_snr_db, claims, used, bool(used.any()))
         if self.x is not None:
             coast = t_s - self.t_update
             if not used.any() and c.reacquire_coast_s > 0 and coast >= c.reacquire_coast_s - 1e-9:
@@ -381,76 +357,26 @@ class DopplerTracker:
         return len(tent.t_s) >= c.confirm_hits and (
             tent.concurrent >= 2 or abs(tent.rate() - self.x[1]) > c.max_doppler_rate_hz_s / 2)
 
-    def _contenders(self, t_s):
-        """Other movers (:meth:`_is_other`) predicted within ``2 crossing_hz``
-        of the track's prediction: ``[(tentative, predicted Doppler)]``."""
-        out = []
-        for tent in self.tentatives:
-            if self._is_other(tent):
-                pred = tent.predict_fitted(t_s)
-                if abs(pred - self.x[0]) <= 2.0 * self.c.crossing_hz:
-                    out.append((tent, pred))
-        return out
+    def _unresolved_hz(self, tent) -> float:
+        """How close to a mover's echo the drone's is not resolved from it:
+        ``crossing_hz`` plus half the mover's Doppler smear over the window,
+        ``|fdot| T / 2``."""
+        return self.c.crossing_hz + 0.5 * self.c.window_s * abs(tent.rate())
 
-    def _joint(self, cand_hz, sigma_hz, eligible, claims, near, crossing):
-        r"""Global nearest neighbour of the track and the movers ``near`` it.
-
-        Every assignment of distinct candidates (or none) to the track and to
-        each mover is scored by
-
-        .. math::  \sum_i \min(\nu_i^2 / S_i,\ g^2),
-
-        ``g = gate_sigma``; for the track ``S = (gate / g)^2``, ``gate`` the
-        association gate (``g sqrt(P_ff + sigma^2)`` clipped to
-        ``[gate_min_hz, gate_max_hz]``; ``sigma`` the ambiguous one,
-        :func:`ambiguous_sigma_hz`, when ``crossing``: a mover is predicted
-        within ``crossing_hz``), for a mover ``S = (init_gate_hz / g)^2``
-        around its fitted line (:meth:`_Tentative.predict_fitted`).
-        Candidates outside a gate, or claimed by other tentatives, are not
-        offered.  A merged peak goes to one of them, never to both: the track
-        does not learn from a peak that another mover explains.
-
-        Returns
-        -------
-        j : int or None
-            The track's candidate.
-        got : list of (int or None, _Tentative)
-            Each mover's candidate.
-        """
-        c = self.c
-        g2 = c.gate_sigma ** 2
-        sig = ambiguous_sigma_hz(sigma_hz, c) if crossing else sigma_hz
-        gate = np.clip(c.gate_sigma * np.sqrt(self.P[0, 0] + sig ** 2), c.gate_min_hz,
-                       max(c.gate_max_hz, c.gate_min_hz))
-        d_track = g2 * ((cand_hz - self.x[0]) / gate) ** 2
-        options = [[None] + [int(j) for j in np.flatnonzero(eligible)]]
-        costs = [{None: g2, **{j: min(d_track[j], g2) for j in options[0][1:]}}]
-        s_mover = c.init_gate_hz / c.gate_sigma
-        free = np.ones(len(cand_hz), dtype=bool)
-        free[list(claims)] = False
-        for _, pred in near:
-            d = (cand_hz - pred) ** 2 / s_mover ** 2
-            js = [int(j) for j in np.flatnonzero(free & (d <= g2))]
-            options.append([None] + js)
-            costs.append({None: g2, **{j: d[j] for j in js}})
-        best, best_cost = None, np.inf
-        for combo in itertools.product(*options):
-            taken = [j for j in combo if j is not None]
-            if len(set(taken)) < len(taken):
-                continue
-            cost = sum(cs[j] for cs, j in zip(costs, combo))
-            if cost < best_cost - 1e-12:
-                best, best_cost = combo, cost
-        return best[0], [(j, tent) for j, (tent, _) in zip(best[1:], near)]
+    def _others_predicted(self, t_s):
+        """Other movers (:meth:`_is_other`) and their Doppler at ``t_s`` on
+        the line fitted to their last detections (:meth:`_Tentative.predict_fitted`)."""
+        return [(tent, tent.predict_fitted(t_s)) for tent in self.tentatives if self._is_other(tent)]
 
     def _claims(self, t_s, cand_hz):
         """Nearest candidate of each live tentative (within ``init_gate_hz``)."""
         claims = {}
         taken = np.zeros(len(cand_hz), dtype=bool)
-        self.tentatives = [t for t in self.tentatives
-                           if t_s - max(t.t_s[-1], t.held_s) <= self.c.hop_s * 1.5 + 1e-9]
+        self.tentatives = [t for t in self.tentatives if t_s - t.t_s[-1] <= self.c.hop_s * 1.5 + 1e-9]
         for tent in sorted(self.tentatives, key=lambda t: -len(t.t_s)):
-            pred, _ = tent.predict(t_s)
+            # an established one on its fitted line: a merged peak's offset
+            # must not swing its prediction onto the drone's echo
+            pred = tent.predict_fitted(t_s) if len(tent.t_s) >= self.c.confirm_hits else tent.predict(t_s)[0]
             free = np.flatnonzero(~taken & (np.abs(cand_hz - pred) <= self.c.init_gate_hz))
             if free.size:
                 j = free[np.argmin(np.abs(cand_hz[free] - pred))]
@@ -458,19 +384,12 @@ class DopplerTracker:
                 claims[j] = tent
         return claims
 
-    def _update_tentatives(self, t_s, cand_hz, cand_snr_db, claims, used, f_track=np.nan, held=()):
-        """Extend the claimed tentatives, start new ones from the free
-        candidates; ``f_track``: the track's detection now (NaN: none)."""
-        track_updated = bool(np.isfinite(f_track))
-        survivors = [tent for tent in held if t_s - tent.t_s[-1] <= self.c.coast_max_s + 1e-9]
-        for tent in survivors:
-            tent.held_s = float(t_s)
+    def _update_tentatives(self, t_s, cand_hz, cand_snr_db, claims, used, track_updated=False):
+        survivors = []
         for j, tent in claims.items():
             if used[j]:
                 continue
-            # seen beside the track's detection, and resolved from it (closer
-            # than crossing_hz two peaks may be one echo split in two)
-            tent.concurrent += int(track_updated and abs(cand_hz[j] - f_track) >= self.c.crossing_hz)
+            tent.concurrent += int(track_updated)
             tent.t_s.append(float(t_s))
             tent.f_hz.append(float(cand_hz[j]))
             tent.snr_db.append(float(cand_snr_db[j]))
