@@ -31,7 +31,8 @@ its prediction, instead of coasting on a stale Doppler rate until it is
 dropped.
 
 Other movers: candidates not taken by the track are followed as tentatives
-all the time.  One that was seen while the track was being updated
+all the time (an established one claims the candidate nearest the line
+fitted to its last six detections, :meth:`_Tentative.predict_fitted`).  One that was seen while the track was being updated
 (``concurrent``) is a different object: it may neither be associated with the
 track nor confirmed as a new one, so a stronger mover that crosses the
 drone's Doppler, or stays while the drone hides near zero Doppler, does not
