@@ -31,12 +31,22 @@ its prediction, instead of coasting on a stale Doppler rate until it is
 dropped.
 
 Other movers: candidates not taken by the track are followed as tentatives
-all the time.  One that was seen while the track was being updated
+all the time (an established one claims the candidate nearest the line
+fitted to its last six detections, :meth:`_Tentative.predict_fitted`).  One that was seen while the track was being updated
 (``concurrent``) is a different object: it may neither be associated with the
 track nor confirmed as a new one, so a stronger mover that crosses the
 drone's Doppler, or stays while the drone hides near zero Doppler, does not
 take the track over.  For ``reacquire_s`` after a loss a new track must
-start near the lost one's extrapolation.  Its
+start near the lost one's extrapolation.
+
+Crossings: while another established mover is predicted (on the line fitted
+to its last detections) within ``crossing_hz + |fdot| T / 2`` of the track
+(unresolved: the mover's main lobe, widened by its Doppler smear over the
+window), a detection the track takes may be a merged peak or one pulled by
+the stronger echo: it is *ambiguous*, its sigma raised to at least
+``crossing_hz / 2`` (:func:`ambiguous_sigma_hz`) and it does not adapt the
+process noise, so it cannot bend the track's Doppler rate toward the other
+mover's; the smoother treats it the same way.  Its
 filtered state is the online output; :func:`rts_smooth` gives the batch
 (smoothed) output over each track's span.
 """
@@ -69,10 +79,12 @@ class AdaptiveRateNoise:
         self.m = (1.0 - self.a) * self.m + self.a * min(float(nis), 4.0 * self.max_scale)
 
 
-def adaptive_q_hz2_s3(t_s, z_hz, sigma_hz, config, x0, P0):
+def adaptive_q_hz2_s3(t_s, z_hz, sigma_hz, config, x0, P0, ambiguous=None):
     """Per-instant process noise ``q`` (n,) of the adaptive forward filter on
     ``z_hz`` (NaN: miss), the law of :class:`DopplerTracker`; ``q[k]`` drives
-    the transition into instant ``k``.  For :func:`rts_smooth`."""
+    the transition into instant ``k``.  ``ambiguous`` (n,) bool: detections
+    that do not adapt the noise (taken during a crossing).  For
+    :func:`rts_smooth`."""
     c = config
     noise = AdaptiveRateNoise(c.hop_s, c.track_q_adapt_s, c.track_q_max_scale)
     n = len(t_s)
@@ -86,7 +98,8 @@ def adaptive_q_hz2_s3(t_s, z_hz, sigma_hz, config, x0, P0):
         if np.isfinite(z_hz[k]):
             S = P[0, 0] + sigma_hz[k] ** 2
             nu = z_hz[k] - x[0]
-            noise.update(nu * nu / S)
+            if ambiguous is None or not ambiguous[k]:
+                noise.update(nu * nu / S)
             K = P[:, 0] / S
             x = x + K * nu
             P = P - np.outer(K, P[0])
@@ -136,6 +149,13 @@ def measurement_sigma_hz(snr_db, window_s, scale=1.5, floor_hz=0.05):
     """
     snr = 10.0 ** (np.asarray(snr_db, dtype=float) / 10.0)
     return np.maximum(scale * np.sqrt(3.0) / (np.pi * window_s * np.sqrt(np.maximum(snr, 1e-3))), floor_hz)
+
+
+def ambiguous_sigma_hz(sigma_hz, config):
+    """Sigma of a detection taken while two echoes are unresolved: at least
+    half the crossing width (``crossing_hz / 2``), since a merged peak lies
+    anywhere between the two echoes."""
+    return np.maximum(sigma_hz, 0.5 * config.crossing_hz)
 
 
 def kalman_filter(t_s, z_hz, sigma_hz, q_hz2_s3, x0, P0):
@@ -202,6 +222,16 @@ class _Tentative:
         rate = (self.f_hz[-1] - self.f_hz[-2]) / (self.t_s[-1] - self.t_s[-2])
         return self.f_hz[-1] + rate * (t - self.t_s[-1]), rate
 
+    def predict_fitted(self, t):
+        """Doppler at ``t`` from the straight line fitted to the last six
+        detections: steadier than :meth:`predict` where a detection is off
+        by a hertz or two (a peak merged with another echo's)."""
+        if len(self.t_s) < 3:
+            return self.predict(t)[0]
+        ts = np.asarray(self.t_s[-6:])
+        rate, f0 = np.polyfit(ts - ts[-1], self.f_hz[-6:], 1)
+        return float(f0 + rate * (t - ts[-1]))
+
 
 @dataclass
 class TrackStep:
@@ -211,7 +241,9 @@ class TrackStep:
     ``filtered_hz``: the causal estimate after it (NaN when not tracking);
     ``track``: id of the confirmed track (-1 when none);
     ``confirmed``: detections ``(t_s, f_hz, snr_db)`` of a track confirmed at
-    this instant (its tentative history, earlier instants included).
+    this instant (its tentative history, earlier instants included);
+    ``ambiguous``: the detection was taken while another mover's echo was
+    within ``crossing_hz`` (its sigma is :func:`ambiguous_sigma_hz`).
     """
 
     t_s: float
@@ -220,6 +252,7 @@ class TrackStep:
     filtered_hz: float = np.nan
     track: int = -1
     confirmed: tuple = ()
+    ambiguous: bool = False
 
 
 class DopplerTracker:
@@ -245,12 +278,14 @@ class DopplerTracker:
         return float(measurement_sigma_hz(snr_db, self.c.window_s, self.c.meas_sigma_scale,
                                           self.c.meas_sigma_floor_hz))
 
-    def _update(self, z, snr_db):
-        s2 = self._sigma(snr_db) ** 2
+    def _update(self, z, snr_db, ambiguous=False):
+        s = self._sigma(snr_db)
+        s2 = (float(ambiguous_sigma_hz(s, self.c)) if ambiguous else s) ** 2
         S = self.P[0, 0] + s2
         K = self.P[:, 0] / S
         nu = z - self.x[0]
-        self.noise.update(nu * nu / S)
+        if not ambiguous:
+            self.noise.update(nu * nu / S)
         self.x = self.x + K * nu
         self.P = self.P - np.outer(K, self.P[0])
 
@@ -284,15 +319,18 @@ class DopplerTracker:
                 # A detection that continues another established mover whose
                 # Doppler rate the drone cannot have is not the drone's.
                 for j, tent in claims.items():
-                    other = tent.concurrent >= 2 or abs(tent.rate() - self.x[1]) > c.max_doppler_rate_hz_s / 2
-                    if len(tent.t_s) >= c.confirm_hits and other:
+                    if self._is_other(tent):
                         eligible[j] = False
+                # Another mover's echo unresolved from the track's: the
+                # detection may be a merged or pulled peak (module doc).
+                crossing = c.crossing_hz > 0 and any(
+                    abs(pred - self.x[0]) <= self._unresolved_hz(tent) for tent, pred in self._others_predicted(t_s))
                 inside = np.flatnonzero(eligible)
                 if inside.size:
                     j = inside[np.argmin(np.abs(nu[inside]) / np.sqrt(S[inside]))]
-                    self._update(cand_hz[j], cand_snr_db[j])
+                    self._update(cand_hz[j], cand_snr_db[j], ambiguous=crossing)
                     self.t_update = t_s
-                    out.f_hz, out.snr_db = float(cand_hz[j]), float(cand_snr_db[j])
+                    out.f_hz, out.snr_db, out.ambiguous = float(cand_hz[j]), float(cand_snr_db[j]), crossing
                     used[j] = True
             if t_s - self.t_update > c.coast_max_s + 1e-9:
                 self.last_lost = (self.t_last, self.x.copy())
@@ -313,13 +351,33 @@ class DopplerTracker:
             return out
         return self._confirm(out, t_s)
 
+    def _is_other(self, tent) -> bool:
+        """An established tentative that is another mover: seen while the
+        track was updated, or with a Doppler rate the track cannot have."""
+        c = self.c
+        return len(tent.t_s) >= c.confirm_hits and (
+            tent.concurrent >= 2 or abs(tent.rate() - self.x[1]) > c.max_doppler_rate_hz_s / 2)
+
+    def _unresolved_hz(self, tent) -> float:
+        """How close to a mover's echo the drone's is not resolved from it:
+        ``crossing_hz`` plus half the mover's Doppler smear over the window,
+        ``|fdot| T / 2``."""
+        return self.c.crossing_hz + 0.5 * self.c.window_s * abs(tent.rate())
+
+    def _others_predicted(self, t_s):
+        """Other movers (:meth:`_is_other`) and their Doppler at ``t_s`` on
+        the line fitted to their last detections (:meth:`_Tentative.predict_fitted`)."""
+        return [(tent, tent.predict_fitted(t_s)) for tent in self.tentatives if self._is_other(tent)]
+
     def _claims(self, t_s, cand_hz):
         """Nearest candidate of each live tentative (within ``init_gate_hz``)."""
         claims = {}
         taken = np.zeros(len(cand_hz), dtype=bool)
         self.tentatives = [t for t in self.tentatives if t_s - t.t_s[-1] <= self.c.hop_s * 1.5 + 1e-9]
         for tent in sorted(self.tentatives, key=lambda t: -len(t.t_s)):
-            pred, _ = tent.predict(t_s)
+            # an established one on its fitted line: a merged peak's offset
+            # must not swing its prediction onto the drone's echo
+            pred = tent.predict_fitted(t_s) if len(tent.t_s) >= self.c.confirm_hits else tent.predict(t_s)[0]
             free = np.flatnonzero(~taken & (np.abs(cand_hz - pred) <= self.c.init_gate_hz))
             if free.size:
                 j = free[np.argmin(np.abs(cand_hz[free] - pred))]
