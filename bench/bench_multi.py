@@ -176,6 +176,8 @@ def _run(scene, seed, duration_s, layout, single):
                                                 window_s=sim.window_s) for j in truths}
     row["primary_reason"] = res.info["primary_reason"]
     row["primary_decided"] = res.info.get("primary_decided")
+    # as `dtrack track --targets multi` decides it (dtrack.pipeline: MultiResult.trust)
+    row["trustworthy"], row["why"] = res.trust(config)
     row["n_tracks"] = len(res.tracks)
     if single and scene != "drone":
         try:
@@ -210,6 +212,8 @@ def summarise(rows) -> dict:
                        or r["score"]["primary"]["p90_m"] is None)
         # the drone's track more than the 5 m gate off at p90: lost, or another mover's
         off = sum(1 for r in ok if r["score"]["primary"]["p90_m"] is None or r["score"]["primary"]["p90_m"] > 5.0)
+        wrong = [r for r in ok if (r["score"]["primary"]["captured_s"] or 0) > 1.0
+                 or r["score"]["primary"]["p90_m"] is None or r["score"]["primary"]["p90_m"] > 5.0]
         req = tracked = within = 0
         for r in ok:
             for j, pt in r["score"]["per_truth"].items():
@@ -234,6 +238,10 @@ def summarise(rows) -> dict:
             # the worst outcome: a wrong drone track that summary.json stands behind (IQ level: its trustworthy)
             "runs_trusted_with_drone_p90_over_5m": sum(1 for r in ok if r.get("trustworthy") and (
                 r["score"]["primary"]["p90_m"] is None or r["score"]["primary"]["p90_m"] > 5.0)),
+            # captured > 1 s or p90 over 5 m, and trustworthy: the overconfident outcome
+            "runs_wrong": len(wrong),
+            "runs_trusted_while_wrong": sum(1 for r in wrong if r.get("trustworthy")),
+            "runs_trusted": sum(1 for r in ok if r.get("trustworthy")),
             "movers_required": req, "movers_tracked": tracked, "movers_p90_within_2x_bound": within,
             "id_switches_per_min": sum(r["score"]["id_switches"] for r in ok) / minutes if minutes else None,
             "false_tracks_per_min": sum(len(r["score"]["false_tracks"]) for r in ok) / minutes if minutes else None,
@@ -283,7 +291,8 @@ def main(argv=None):
             (a.out / "runs.json").write_text(json.dumps(rows, indent=1, default=float))
             sc = row.get("score", {}).get("primary", {})
             print(f"{row['scene']:>11} seed {row['seed']:3d}: drone p90 {sc.get('p90_m')}, captured "
-                  f"{sc.get('captured_s')} s, tracks {row.get('n_tracks')}, {row['elapsed_s']:.1f} s"
+                  f"{sc.get('captured_s')} s, trusted {row.get('trustworthy')}, tracks {row.get('n_tracks')}, "
+                  f"{row['elapsed_s']:.1f} s"
                   + (f", single {row['single'].get('p90_m')}" if "single" in row else "")
                   + (f" ERROR {row['error']}" if "error" in row else ""), flush=True)
     summary = summarise(rows)

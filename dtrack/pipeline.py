@@ -327,22 +327,11 @@ def _track_multi(case: Path, where: Path, outputs: OutputSet, site, detections, 
     primary = tracks.tracks[tracks.primary]
     write_track(outputs.path("track.csv"), _with_utc(primary, t0_utc))
     info = result.info
-    target = next(t for t in info["targets"] if t["target"] == tracks.primary)
-    why = []
-    if not target["chi_square_passed"]:
-        why.append(f"the drone's track (target {tracks.primary}) fails its chi-square test")
-    if not info.get("primary_decided", True):
-        why.append("which mover is the drone is not decided by the data: the height evidence (log-likelihood "
-                   "ratio air vs ground) does not single one out by the required margin")
-    why.extend(f"the drone's detections tracked alone by the single-target tracker: {w}"
-               for w in info.get("primary_integrity", []))
-    span = target["t_last_s"] - target["t_first_s"]
-    if span < config.min_trust_span_s:
-        why.append(f"too short a track: {span:.1f} s, fewer than {config.min_trust_span_s:g} s")
+    trusted, why = result.trust(config)
     summary = {"mode": "batch", "targets": "multi", "case": str(case),
                "input": "capture" if where == case else "detections.csv",
                "dimension": primary.dim, "movers": len(tracks), "primary": tracks.primary,
-               "primary_reason": info["primary_reason"], "trustworthy": not why, "why": why,
+               "primary_reason": info["primary_reason"], "trustworthy": trusted, "why": why,
                "multi": info, "config": dataclasses.asdict(config)}
     if config.mode != "batch":
         summary["note"] = "several movers are tracked in batch (the online multi-target tracker is not built yet)"

@@ -148,6 +148,37 @@ class MultiResult:
     movers: list
     info: dict
 
+    def trust(self, config: BackendConfig) -> tuple[bool, list[str]]:
+        """``trustworthy`` and ``why`` of a multi-target run's summary.json: whether the
+        tracker stands behind the drone's track (``track.csv``), and if not, the reasons.
+
+        Not trustworthy: no mover was followed; the drone's track fails its
+        chi-square test; the height evidence does not single out the drone
+        (``primary_decided``); the drone's detections tracked alone by the
+        single-target tracker raise a doubt (``primary_integrity``,
+        :meth:`MultiTracker.integrity`); another association of the drone's
+        detections where its Dopplers cross another mover's is not clearly
+        worse (``primary_crossings``, :meth:`MultiTracker.crossing_doubts`);
+        the track spans fewer than ``config.min_trust_span_s`` seconds.
+        """
+        info = self.info
+        if self.tracks.primary is None:
+            return False, ["no mover was followed"]
+        target = next(t for t in info["targets"] if t["target"] == self.tracks.primary)
+        why = []
+        if not target["chi_square_passed"]:
+            why.append(f"the drone's track (target {self.tracks.primary}) fails its chi-square test")
+        if not info.get("primary_decided", True):
+            why.append("which mover is the drone is not decided by the data: the height evidence (log-likelihood "
+                       "ratio air vs ground) does not single one out by the required margin")
+        why.extend(f"the drone's detections tracked alone by the single-target tracker: {w}"
+                   for w in info.get("primary_integrity", []))
+        why.extend(info.get("primary_crossings", []))
+        span = target["t_last_s"] - target["t_first_s"]
+        if span < config.min_trust_span_s:
+            why.append(f"too short a track: {span:.1f} s, fewer than {config.min_trust_span_s:g} s")
+        return not why, why
+
 
 def _site_at(site: Site, altitude_m):
     return site if altitude_m is None else replace(site, target_altitude_m=float(altitude_m))
