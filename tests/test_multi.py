@@ -222,6 +222,76 @@ def test_primary_integrity_names_the_receivers_of_a_slow_misfit():
     assert any(d.startswith(f"receiver {site.receiver_ids[0]}:") and "residuals are slow" in d for d in doubts)
 
 
+def test_doppler_crossings_of_known_curves():
+    """Two lines crossing at 2.02 s (between instants), then, with no sign change, a parabola
+    that comes within 1 Hz of a constant at 6.0 s: both meetings found (the crossing at the
+    instant nearest it); a touch farther apart than ``near_hz`` is not one."""
+    from dtrack.backend.association import doppler_crossings
+    t = np.round(np.arange(0.0, 8.0001, 0.05), 6)
+    a = np.where(t < 4.0, 10.1 - 5.0 * t, -9.9)
+    b = np.where(t < 4.0, 5.0 * t - 10.1, -9.9 + 1.0 + (t - 6.0) ** 2)
+    got = doppler_crossings(t, a, b, near_hz=3.0)
+    np.testing.assert_allclose(got, [2.0, 6.0])
+    np.testing.assert_allclose(doppler_crossings(t, a, b, near_hz=0.5), [2.0])
+    assert len(doppler_crossings(t, a + 100.0, b, near_hz=3.0)) == 0
+
+
+def _walker_scene_from_truth(seed, duration_s=10.0):
+    """A drone and a walker (four receivers): the tracker's movers solved from the truth on
+    their own detections, and the scene's true Dopplers."""
+    from dtrack.backend.multi import MultiConfig, MultiTracker, Mover
+    site, movers, rng = make_scene("walker", seed, layout="four-receivers", duration_s=duration_s)
+    det, src = simulate_detections(site, movers, rng, duration_s)
+    mt = MultiTracker(site, det, BackendConfig(mode="batch"), MultiConfig())
+    truths = truths_of(movers)
+    solved = []
+    for m, alt in ((0, site.target_altitude_m), (1, 1.0)):
+        t, p = truths[m].t_s, truths[m].position_m[:, :2]
+        x = np.hstack([p, np.gradient(p, t, axis=0)])
+        solved.append(mt.solve(Mover(m, alt, np.flatnonzero(src == m), t, x), np.flatnonzero(src == m)))
+    mt.movers, mt.owner, mt.next_id = solved, src.copy(), 2
+    return site, movers, det, src, mt, truths
+
+
+def _drone_p90_m(mover, truth):
+    from dtrack.evaluate.metrics import error_quantile_m, position_errors_m
+    from dtrack.types import Truth
+    track = Track(mover.t_s, mover.x[:, :2], mover.x[:, 2:], np.zeros((len(mover.t_s), 2, 2)))
+    _, e = position_errors_m(track, Truth(truth.t_s, truth.position_m[:, :2]))
+    return error_quantile_m(e, 0.9)
+
+
+def test_crossing_test_corrects_a_swap_where_drone_and_walker_dopplers_cross():
+    """Issue 10's overconfidence: where the drone's and a walker's Dopplers cross at one receiver,
+    the association can continue each curve with the other's tail.  Built from the situation
+    (seed 2: the true curves cross at rx2): with the tails swapped there, the EM keeps dozens of
+    the walker's echoes in the drone's track (metres off); the crossing test solves the swapped
+    association, finds it cheaper, takes it, and the drone's track is back within 0.3 m of the
+    truth.  On the right association no alternative is cheaper and none is left undecided."""
+    from dtrack.backend.association import doppler_crossings
+    from dtrack.sim.doppler import mean_dopplers_hz
+    site, movers, det, src, mt, truths = _walker_scene_from_truth(2)
+    best, doubts = mt.test_crossings(0)
+    assert best is None and doubts == []
+    good = _drone_p90_m(mt.movers[0], truths[0])
+    # where the true Dopplers cross (independent of the tracker's predictions)
+    t = np.arange(0.5, 9.5, 0.05)
+    f0, f1 = (mean_dopplers_hz(site, movers[m].path, t, 0.5) for m in (0, 1))
+    meets = {rid: doppler_crossings(t, f0[i], f1[i], 3.0) for i, rid in enumerate(site.receiver_ids)}
+    rid, t_c = next((r, m[0]) for r, m in meets.items() if len(m))
+    wrong = mt.swapped_owner(0, 1, (rid,), t_c, 10.0)
+    mt.owner = wrong
+    mt.movers = [mt.solve(mt.movers[j], np.flatnonzero(wrong == j)) for j in (0, 1)]
+    mt.iterate()
+    assert ((mt.owner == 0) & (src == 1)).sum() > 20          # the EM alone keeps the swap
+    assert _drone_p90_m(mt.movers[0], truths[0]) > 1.0
+    doubts = mt.resolve_crossings(0)
+    assert mt.crossing_swaps and all(s["cost_change"] < 0 for s in mt.crossing_swaps)
+    assert ((mt.owner == 0) & (src == 1)).sum() <= 10
+    assert _drone_p90_m(mt.movers[0], truths[0]) < max(0.3, 1.5 * good)
+    assert doubts == []
+
+
 # ------------------------------------------------------------------- figures
 
 def _axes_box(rgb, colour):

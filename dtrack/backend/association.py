@@ -232,3 +232,45 @@ def assign_detections(detections: Detections, predicted_hz: np.ndarray, sigma_hz
             if sub_ok[movers[i], j]:
                 owner[js[j]] = movers[i]
     return owner
+
+
+def doppler_crossings(t_s, a_hz, b_hz, near_hz: float, min_apart_s: float = 0.5) -> np.ndarray:
+    """Where two movers' predicted Doppler curves at one receiver meet, s.
+
+    At such an instant the scan's two echoes are within the noise of both
+    predictions, so which curve continues which after it is the one decision
+    the joint assignment can get wrong while every echo stays explained (a
+    swap: each mover's tail is the other's).
+
+    Parameters
+    ----------
+    t_s : ndarray, shape (n,)
+        Increasing instants where both movers are followed, s.
+    a_hz, b_hz : ndarray, shape (n,)
+        The two movers' predicted Dopplers there, Hz.
+    near_hz : float
+        A touch without a crossing counts where ``|a - b|`` has a local
+        minimum below this, Hz.
+    min_apart_s : float
+        Meetings closer than this are one (the first is kept), s.
+
+    Returns
+    -------
+    ndarray
+        The instants of the meetings: a sign change of ``a - b`` (the later
+        instant of the pair), or a local minimum of ``|a - b|`` below
+        ``near_hz``.
+    """
+    t = np.asarray(t_s, dtype=float)
+    d = np.asarray(a_hz, dtype=float) - np.asarray(b_hz, dtype=float)
+    if len(d) < 2:
+        return np.zeros(0)
+    cross = np.flatnonzero(np.sign(d[1:]) * np.sign(d[:-1]) < 0) + 1
+    ad = np.abs(d)
+    inner = np.flatnonzero((ad[1:-1] <= ad[:-2]) & (ad[1:-1] < ad[2:]) & (ad[1:-1] < near_hz)) + 1
+    events = np.unique(np.r_[cross, inner])
+    out = []
+    for k in events:
+        if not out or t[k] - out[-1] >= min_apart_s:
+            out.append(float(t[k]))
+    return np.array(out)

@@ -50,11 +50,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from dtrack.backend.association import assign_detections, doppler_tracklets
+from dtrack.backend.association import assign_detections, doppler_crossings, doppler_tracklets
 from dtrack.backend.batch import solve_batch
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.graph import build_problem, check_observable
 from dtrack.backend.initialiser import candidate_grid, chi_square_test, dead_reckon, search_region
+from dtrack.backend.integrity import unresolved_margin
 from dtrack.backend.noise import resolve_noise
 from dtrack.backend.tracker import run_batch
 from dtrack.config import check_params, documented, param
@@ -62,6 +63,15 @@ from dtrack.errors import DtrackError, InsufficientDataError
 from dtrack.geometry import lift_planar, window_mean_doppler_hz
 from dtrack.io.site import Site
 from dtrack.types import Detections, DopplerMeasurements, Track, Tracks
+
+
+#: Altitudes about the site's ``target_altitude_m`` at which flying movers are solved to tell
+#: which one flies there (:meth:`MultiTracker.airborne_evidence`), m.
+ALTITUDE_OFFSETS_M = (-3.0, -1.5, 1.5, 3.0)
+
+#: Two echoes of one scan closer than this many noise sigmas can be taken for each other:
+#: where two movers' predicted Dopplers come that close, the crossing test tries the swap.
+CONFUSION_SIGMA = 3.0
 
 
 @documented
@@ -106,6 +116,9 @@ class MultiConfig:
     primary_min_llr: float = param(3.0, "The drone is decided when its log-likelihood ratio air vs ground "
                                    "exceeds this and the next mover's by this (else summary.json says it "
                                    "is not: trustworthy false).", unit="cost (half chi-square)", gt=0)
+    crossing_rounds: int = param(3, "Rounds of the crossing test: where the drone's Dopplers meet another "
+                                 "mover's, the association with their tails swapped is solved; a cheaper one "
+                                 "is taken and the test runs again, at most this often.", unit="count", ge=0)
     ground_height_m: float = param(1.0, "Height of a ground mover's echo (walker, car), for the height test "
                                    "of 2-D sites.", unit="m")
 
@@ -238,6 +251,8 @@ class MultiTracker:
         self.tried = set()
         self.scores = {}
         self.births = []
+        self.crossing_swaps = []
+        self.crossing_doubts = []
         self.step_s = self.config.step_s or _data_step(detections.t_s)
         self.n_instants = len(np.unique(np.round(detections.t_s, 6)))
         f = np.abs(detections.doppler_hz)
@@ -513,6 +528,41 @@ class MultiTracker:
             out.append(new)
         self.movers = out
 
+    def airborne_evidence(self):
+        """Which of several flying movers flies at the site's altitude (2-D sites).
+
+        A mover whose log-likelihood ratio air vs ground exceeds
+        ``primary_min_llr`` flies; with two or more such movers that ratio
+        does not say which one is the drone (both are in the air, and the
+        ratio's size depends on each one's geometry).  Each is solved at the
+        site's altitude ``h0`` and at ``h0 +- 1.5`` and ``h0 +- 3`` m; its
+        *altitude deficit* ``c(h0) - min_h c(h)`` (>= 0, cost units) is small
+        for the mover that flies at ``h0`` and grows with its distance from
+        it.  :func:`choose_primary` then takes the smallest deficit and
+        :func:`primary_decided` asks the others' to exceed it by
+        ``primary_min_llr``.
+        """
+        if self.dim != 2:
+            return
+        h0 = float(self.site.target_altitude_m)
+        fly = [j for j, m in enumerate(self.movers)
+               if (m.evidence.get("log_likelihood_ratio_air_vs_ground") or 0.0) > self.multi.primary_min_llr]
+        if len(fly) < 2:
+            return
+        for j in fly:
+            mv, rows = self.movers[j], np.flatnonzero(self.owner == j)
+            at_h0 = self.solve(replace(mv, altitude_m=h0), rows)
+            if at_h0 is None:
+                continue
+            costs = {h0: at_h0.cost}
+            for dh in ALTITUDE_OFFSETS_M:
+                trial = self.solve(replace(at_h0, altitude_m=h0 + dh), rows)
+                if trial is not None:
+                    costs[h0 + dh] = trial.cost
+            best_h = min(costs, key=costs.get)
+            mv.evidence = {**mv.evidence, "altitude_deficit": float(costs[h0] - costs[best_h]),
+                           "best_altitude_m": float(best_h)}
+
     # ---------------------------------------------------------- integrity
     def integrity(self, j: int) -> list[str]:
         """The single-target tracker's doubts about mover ``j``: its detections tracked alone.
@@ -540,6 +590,152 @@ class MultiTracker:
             return [f"its detections cannot be tracked alone by the single-target tracker ({e})"]
         return alone.trust(cfg)[1]
 
+    # ----------------------------------------------------------- crossings
+    def crossings(self, j: int) -> list[tuple[int, tuple, float, float]]:
+        """Where mover ``j``'s predicted Dopplers meet another mover's: ``(k, receivers, t_a, t_b)``.
+
+        Per receiver, every meeting of the two curves
+        (:func:`~dtrack.backend.association.doppler_crossings`, a touch within
+        :data:`CONFUSION_SIGMA` noise sigmas included, meetings 1 s apart at
+        least) starts an alternative: the detections at that receiver
+        swapped between the movers up to the next meeting there (or the end
+        of their common span); where the curves meet at all, one more swaps
+        the receiver's detections over the whole common span (a birth that
+        took the other mover's echoes there).  Where the curves meet at every
+        receiver at once (the movers side by side: a track can follow the
+        other mover), the segments between such meetings at all receivers.
+        A tail that is wrong from one meeting on is reached segment by
+        segment: :meth:`resolve_crossings` takes one cheaper swap per round.
+        """
+        mv, out = self.movers[j], []
+        near = CONFUSION_SIGMA * self.config.noise_hz
+        n_rx = len(self.site.receiver_ids)
+        for k, other in enumerate(self.movers):
+            lo, hi = max(mv.t_s[0], other.t_s[0]), min(mv.t_s[-1], other.t_s[-1])
+            if hi - lo < 2 * self.step_s:
+                continue
+            t = np.arange(lo, hi + 1e-9, self.step_s)
+            rx = np.repeat(np.arange(n_rx), len(t))
+            tt = np.tile(t, n_rx)
+            gap = (predict_dopplers(self.site, mv, tt, rx, self.config.window_s)
+                   - predict_dopplers(self.site, other, tt, rx, self.config.window_s)).reshape(n_rx, len(t))
+            meets = [((rid,), doppler_crossings(t, gap[i], 0.0, near, min_apart_s=1.0))
+                     for i, rid in enumerate(self.site.receiver_ids)]
+            meets.append((tuple(self.site.receiver_ids),
+                          doppler_crossings(t, np.abs(gap).max(axis=0), 0.0, near, min_apart_s=1.0)))
+            for rids, tc in meets:
+                if len(tc) == 0:
+                    continue
+                out.extend((k, rids, float(a), float(b)) for a, b in zip(tc, np.r_[tc[1:], hi]))
+                if len(rids) == 1:
+                    out.append((k, rids, float(lo), float(hi)))
+        return out
+
+    def swapped_owner(self, j: int, k: int, receivers, t_a: float, t_b: float) -> np.ndarray:
+        """The assignment with movers ``j``'s and ``k``'s detections at ``receivers`` in
+        ``[t_a, t_b]`` exchanged (each one's tail there is the other's)."""
+        d = self.det
+        sel = np.isin(d.receiver, receivers) & (d.t_s >= t_a - 1e-9) & (d.t_s <= t_b + 1e-9)
+        owner = self.owner.copy()
+        owner[sel & (self.owner == j)] = k
+        owner[sel & (self.owner == k)] = j
+        return owner
+
+    def test_crossings(self, j: int):
+        """The crossing test of mover ``j`` (the drone): every swapped association of
+        :meth:`crossings` solved, against the current one.
+
+        Swapping two movers' detections keeps every detection explained and
+        every mover's count of detections per scan, so the association's
+        miss and false-alarm terms cancel and the two hypotheses differ by
+        the two movers' graph costs: ``delta = (c_j' + c_k') - (c_j + c_k)``,
+        a negative log-likelihood ratio.  It is divided by the pair's reduced
+        chi-square where that exceeds 1 (a noise the data say is too small
+        must not make an alternative look clearly worse) and compared with
+        the integrity margin ``ln(1 / risk)``
+        (:func:`~dtrack.backend.integrity.unresolved_margin`): an alternative
+        within it is an association the data do not rule out.
+
+        Returns
+        -------
+        best : tuple or None
+            ``(delta, k, owner, mover_j, mover_k)`` of the cheapest
+            alternative when it is cheaper than the current association.
+        doubts : list of str
+            One line per alternative within the margin (summary.json's ``why``).
+        """
+        margin = unresolved_margin()
+        current = {}
+
+        def now(i):
+            if i not in current:
+                current[i] = self.solve(self.movers[i], np.flatnonzero(self.owner == i))
+            return current[i]
+
+        best, doubts, seen = None, [], set()
+        for k, rids, t_a, t_b in self.crossings(j):
+            owner = self.swapped_owner(j, k, rids, t_a, t_b)
+            key = owner.tobytes()
+            if key in seen or np.array_equal(owner, self.owner):
+                continue
+            seen.add(key)
+            cj, ck = now(j), now(k)
+            aj = self.solve(self.movers[j], np.flatnonzero(owner == j))
+            ak = self.solve(self.movers[k], np.flatnonzero(owner == k))
+            if cj is None or ck is None or aj is None or ak is None:
+                continue
+            delta = aj.cost + ak.cost - cj.cost - ck.cost
+            better = min((cj, ck), (aj, ak), key=lambda p: p[0].cost + p[1].cost)
+            s2 = sum(m.test.statistic for m in better) / max(sum(m.test.dof for m in better), 1)
+            delta_eff = delta / max(s2, 1.0)
+            # what the alternative would change of the drone's track
+            sep = self.separation_m(cj, aj)
+            if sep <= self.config.minimum_separation_m:
+                continue
+            where = ("every receiver" if len(rids) > 1 else f"receiver {rids[0]}")
+            if delta < -1.0 and (best is None or delta < best[0]):
+                best = (delta, k, owner, aj, ak)
+            if abs(delta_eff) <= margin:
+                doubts.append(f"where the drone's Dopplers (target {self.movers[j].target}) meet target "
+                              f"{self.movers[k].target}'s at {where}, {t_a:.1f}-{t_b:.1f} s, the association with "
+                              f"their detections swapped costs {delta_eff:+.1f} against the one taken (within "
+                              f"ln(1/risk) = {margin:.1f}) and moves the drone's track by up to {sep:.0f} m: "
+                              "which echoes are the drone's is not decided")
+        return best, doubts
+
+    def separation_m(self, a: Mover, b: Mover) -> float:
+        """Largest horizontal distance between two trajectories of one mover where both are solved, m."""
+        lo, hi = max(a.t_s[0], b.t_s[0]), min(a.t_s[-1], b.t_s[-1])
+        t = a.t_s[(a.t_s >= lo - 1e-9) & (a.t_s <= hi + 1e-9)]
+        if len(t) == 0:
+            return np.inf
+        pa, pb = _states_at(a.t_s, a.x, t), _states_at(b.t_s, b.x, t)
+        return float(np.linalg.norm(pa[:, :2] - pb[:, :2], axis=1).max())
+
+    def resolve_crossings(self, j: int) -> list[str]:
+        """Take cheaper swapped associations of mover ``j`` (:meth:`test_crossings`) until none is
+        left or ``crossing_rounds`` are spent; the doubts of the last test (module doc)."""
+        doubts = []
+        for _ in range(self.multi.crossing_rounds):
+            best, doubts = self.test_crossings(j)
+            if best is None:
+                return doubts
+            _, k, owner, aj, ak = best
+            target = self.movers[j].target
+            self.crossing_swaps.append({"target": target, "other": self.movers[k].target, "cost_change": best[0]})
+            self.owner = owner
+            self.movers[j], self.movers[k] = aj, ak
+            self.iterate()
+            j = next((i for i, m in enumerate(self.movers) if m.target == target), None)
+            if j is None:
+                return [f"the drone's track (target {target}) was deleted after a swapped association"]
+        if self.multi.crossing_rounds:
+            best, doubts = self.test_crossings(j)
+            if best is not None:
+                doubts = doubts + [f"a cheaper association of the drone's detections (by {-best[0]:.1f}) is left "
+                                   f"after {self.multi.crossing_rounds} rounds of the crossing test"]
+        return doubts
+
     # --------------------------------------------------------------- run
     def run(self) -> MultiResult:
         t0 = time.perf_counter()
@@ -551,6 +747,12 @@ class MultiTracker:
         self.height_evidence()
         self.iterate()
         self.height_evidence()
+        self.airborne_evidence()
+        t_cross = time.perf_counter()
+        self.crossing_doubts = self.check_primary_crossings()
+        t_cross = time.perf_counter() - t_cross
+        if self.crossing_swaps:
+            self.airborne_evidence()
 
         final = []
         for j, mv in enumerate(self.movers):
@@ -561,7 +763,34 @@ class MultiTracker:
         self.movers = final
         self.owner = self.associate()
         t2 = time.perf_counter()
-        return self.result({"births_and_association": t1 - t0, "height_and_final": t2 - t1, "total": t2 - t0})
+        return self.result({"births_and_association": t1 - t0, "height_and_final": t2 - t1 - t_cross,
+                            "crossing_test": t_cross, "total": t2 - t0})
+
+    def primary_index(self) -> int | None:
+        """Index in ``movers`` of the mover :func:`choose_primary` takes for the drone now."""
+        if not self.movers:
+            return None
+        brief = [{"target": m.target, "t_first_s": float(m.t_s[0]), "t_last_s": float(m.t_s[-1]), **m.evidence}
+                 for m in self.movers]
+        target, _ = choose_primary(brief, self.dim, self.site)
+        return next(j for j, m in enumerate(self.movers) if m.target == target)
+
+    def check_primary_crossings(self) -> list[str]:
+        """The crossing test of the drone (:meth:`resolve_crossings`); after a swap the movers'
+        height evidence is renewed, and if another mover is the drone now, its test runs too."""
+        tested = set()
+        doubts = []
+        for _ in range(2):
+            j = self.primary_index()
+            if j is None or self.movers[j].target in tested:
+                break
+            tested.add(self.movers[j].target)
+            n_swaps = len(self.crossing_swaps)
+            doubts = self.resolve_crossings(j)
+            if len(self.crossing_swaps) == n_swaps:
+                break
+            self.height_evidence()
+        return doubts
 
     def result(self, timings) -> MultiResult:
         tracks, targets = {}, []
@@ -584,7 +813,8 @@ class MultiTracker:
         integrity = self.integrity(j_primary) if j_primary is not None else []
         owner_ids = np.array([self.movers[o].target if o >= 0 else -1 for o in self.owner], dtype=int)
         info = {"targets": targets, "primary": primary, "primary_reason": reason, "primary_decided": decided,
-                "primary_integrity": integrity,
+                "primary_integrity": integrity, "primary_crossings": list(self.crossing_doubts),
+                "crossing_swaps": self.crossing_swaps,
                 "births": self.births,
                 "false_alarms": int((self.owner < 0).sum()), "detections": int(len(self.det)),
                 "clutter_density_per_hz": self.clutter_density(), "timings_s": timings,
@@ -597,11 +827,22 @@ def choose_primary(targets, dim: int, site: Site):
 
     2-D: the mover whose detections the site's ``target_altitude_m`` explains
     best against the ground (largest log-likelihood ratio, positive); a tie
-    within 1 goes to the longer track.  3-D: the mover highest above the
-    ground on average.
+    within 1 goes to the longer track; where several movers fly
+    (``altitude_deficit``, :meth:`MultiTracker.airborne_evidence`), the one
+    whose cost at the site's altitude is nearest its best.  3-D: the first
+    mover followed.
     """
     if not targets:
         return None, "no mover was followed"
+    flying = [t for t in targets if t.get("altitude_deficit") is not None]
+    if dim == 2 and len(flying) >= 2:
+        pick = min(flying, key=lambda t: t["altitude_deficit"])
+        others = ", ".join(f"target {t['target']}: {t['altitude_deficit']:.1f} (best at {t['best_altitude_m']:g} m)"
+                           for t in flying if t is not pick)
+        return pick["target"], (f"{len(flying)} movers fly (explained better in the air than at the ground); "
+                                f"target {pick['target']} flies nearest the site's altitude "
+                                f"({site.target_altitude_m:g} m): its cost there exceeds its best by "
+                                f"{pick['altitude_deficit']:.1f} (others: {others})")
     if dim == 2:
         scored = [(t["log_likelihood_ratio_air_vs_ground"] or 0.0, t["t_last_s"] - t["t_first_s"], t["target"])
                   for t in targets]
@@ -622,7 +863,13 @@ def choose_primary(targets, dim: int, site: Site):
 
 def primary_decided(targets, primary, min_llr: float) -> bool:
     """Whether the height evidence decides the drone: its log-likelihood ratio above ``min_llr``
-    and above every other mover's by ``min_llr``."""
+    and above every other mover's by ``min_llr``; where several movers fly
+    (:meth:`MultiTracker.airborne_evidence`), every other one's altitude deficit
+    above the drone's by ``min_llr``."""
+    deficit = {t["target"]: t["altitude_deficit"] for t in targets if t.get("altitude_deficit") is not None}
+    if len(deficit) >= 2 and primary in deficit:
+        # several fly: the drone is the one at the site's altitude, by the margin
+        return all(v - deficit[primary] > min_llr for k, v in deficit.items() if k != primary)
     llr = {t["target"]: t.get("log_likelihood_ratio_air_vs_ground") for t in targets}
     mine = llr.get(primary)
     if mine is None:
