@@ -236,6 +236,37 @@ def test_doppler_crossings_of_known_curves():
     assert len(doppler_crossings(t, a + 100.0, b, near_hz=3.0)) == 0
 
 
+def test_birth_score_at_low_noise_is_set_by_the_noise_not_the_grid():
+    """Births at 0.2 Hz noise (issue 10: "no birth proposal passed its test", 4 per dof against
+    a limit of 3): the drone's own detections over 8 s, dead-reckoned from the 4 m grid, can
+    score several times the noise's chi-square per dof, because a start up to 2.8 m off makes
+    every redundant Doppler miss by a fraction of a hertz.  Refined about the grid's best points
+    the score per dof is that of the noise alone (chi-square: about 1), below the birth limit,
+    on every seed; the coarse grid alone overstates it by 2x or more on some."""
+    from dtrack.backend.graph import build_problem
+    from dtrack.backend.initialiser import candidate_grid, dead_reckon, search_region
+    from dtrack.backend.multi import MultiConfig, refined_dead_reckoning_score
+    from dtrack.sim.movers import DetectionSimConfig
+    from dtrack.types import DopplerMeasurements
+    worst_coarse = 0.0
+    for seed in (0, 1, 2):
+        site, movers, rng = make_scene("drone", seed, layout="four-receivers", duration_s=8.0)
+        det, src = simulate_detections(site, movers, rng, 8.0, DetectionSimConfig(noise_hz=0.2))
+        rows = np.flatnonzero(src == 0)
+        meas = DopplerMeasurements(det.t_s[rows], det.receiver[rows], det.doppler_hz[rows])
+        problem = build_problem(site, meas, BackendConfig(mode="batch", noise_hz=0.2), step_s=0.05)
+        lo, hi = search_region(site, 2, MultiConfig().birth_margin_m)
+        grid = candidate_grid(lo, hi, 4.0)
+        coarse = float(dead_reckon(problem, grid)[1].min())
+        fine = refined_dead_reckoning_score(problem, grid, 4.0)
+        # redundant Dopplers: per instant its Dopplers less the velocity's two components
+        dof = len(rows) - 2 * len(np.unique(np.round(problem.t_s, 6)))
+        assert fine <= coarse
+        assert 0.7 < fine / dof < 1.5, (seed, fine / dof)
+        worst_coarse = max(worst_coarse, coarse / fine)
+    assert worst_coarse > 2.0          # the grid alone overstates it (what the refinement is for)
+
+
 def _walker_scene_from_truth(seed, duration_s=10.0):
     """A drone and a walker (four receivers): the tracker's movers solved from the truth on
     their own detections, and the scene's true Dopplers."""

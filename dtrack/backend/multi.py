@@ -396,18 +396,20 @@ class MultiTracker:
     def birth_score(self, chosen, span) -> float:
         """Dead-reckoning score of the combination on its overlap, per degree of
         freedom (the initialiser's first stage, :func:`~dtrack.backend.initialiser.dead_reckon`,
-        over a coarse grid of the site's region): about 1 when one mover explains every tracklet."""
+        over a coarse grid of the site's region, refined about its best points:
+        :func:`refined_dead_reckoning_score`): about 1 when one mover explains every tracklet."""
         rows = self.birth_rows(chosen, span)
         try:
             problem = build_problem(self.site, self.measurements(rows), self.config, step_s=self.step_s)
         except DtrackError:
             return np.inf
         lo, hi = search_region(self.site, self.dim, self.multi.birth_margin_m)
-        _, score = dead_reckon(problem, candidate_grid(lo, hi, self.multi.birth_grid_m))
+        score = refined_dead_reckoning_score(problem, candidate_grid(lo, hi, self.multi.birth_grid_m),
+                                             self.multi.birth_grid_m)
         # per instant: its Dopplers less the velocity's components
         n_inst = len(np.unique(np.round(problem.t_s, 6)))
         dof = max(len(rows) - self.dim * n_inst, 1)
-        return float(score.min()) / dof
+        return score / dof
 
     def altitudes(self):
         """The height hypotheses of a 2-D site: the target altitude, then the ground."""
@@ -876,6 +878,49 @@ def primary_decided(targets, primary, min_llr: float) -> bool:
         return False
     others = [v for k, v in llr.items() if k != primary and v is not None]
     return mine > min_llr and all(mine - v > min_llr for v in others)
+
+
+def refined_dead_reckoning_score(problem, starts_m, spacing_m: float, keep: int = 3, levels: int = 2) -> float:
+    """The smallest dead-reckoning score over start positions: a coarse grid, then finer
+    grids about its best points (sigma units, :func:`~dtrack.backend.initialiser.dead_reckon`).
+
+    A start ``e`` metres from the mover's makes every redundant Doppler miss by
+    about ``|df/dp| e`` (a fraction of a hertz per metre here), whatever the
+    noise: on a grid of spacing ``h`` (``e`` up to ``h / sqrt 2``) that model
+    error, not the noise, sets the score when the noise is small (4 m and
+    0.2 Hz: 4 to 10 per degree of freedom for one mover's own tracklets,
+    about 1 once refined), so a limit in noise units rejects the right
+    proposal.  Each level keeps the ``keep`` best starts and scores a 9 x 9
+    grid of spacing ``h / 4`` about each (2-D; 3-D: the coarse grid only).
+
+    Parameters
+    ----------
+    problem : Problem
+    starts_m : ndarray, shape (c, d)
+    spacing_m : float
+        Spacing of ``starts_m``, m.
+    keep, levels : int
+
+    Returns
+    -------
+    float
+        The smallest score found.
+    """
+    starts = np.asarray(starts_m, dtype=float)
+    _, score = dead_reckon(problem, starts)
+    best = float(score.min())
+    if starts.shape[1] != 2:
+        return best
+    h = float(spacing_m)
+    for _ in range(levels):
+        top = starts[np.argsort(score)[:keep]]
+        off = np.arange(-4, 5) * (h / 4)
+        local = np.stack(np.meshgrid(off, off, indexing="ij"), axis=-1).reshape(-1, 2)
+        starts = (top[:, None, :] + local[None]).reshape(-1, 2)
+        _, score = dead_reckon(problem, starts)
+        best = min(best, float(score.min()))
+        h /= 4
+    return best
 
 
 def _data_step(t_s) -> float:
