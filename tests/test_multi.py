@@ -267,6 +267,45 @@ def test_birth_score_at_low_noise_is_set_by_the_noise_not_the_grid():
     assert worst_coarse > 2.0          # the grid alone overstates it (what the refinement is for)
 
 
+def test_several_flying_movers_the_drone_is_the_one_at_the_site_altitude():
+    """Two drones: both are explained far better in the air than on the ground, by ratios that
+    depend on their geometry (the second drone's is the larger here).  The drone is the one
+    whose cost at the site's altitude is nearest its best (altitude deficit), decided only when
+    the other's deficit is larger by ``primary_min_llr``; one flying mover keeps the ratio test."""
+    from dtrack.backend.multi import choose_primary, primary_decided
+    from dtrack.sim.scenarios import make_site
+    site = make_site("four-receivers", 12.0)
+    a = {"target": 0, "t_first_s": 0.0, "t_last_s": 15.0, "log_likelihood_ratio_air_vs_ground": 114.0,
+         "altitude_deficit": 0.2, "best_altitude_m": 12.0}
+    b = {"target": 1, "t_first_s": 0.0, "t_last_s": 15.0, "log_likelihood_ratio_air_vs_ground": 144.0,
+         "altitude_deficit": 9.0, "best_altitude_m": 13.5}
+    primary, reason = choose_primary([a, b], 2, site)
+    assert primary == 0 and "nearest the site's altitude" in reason
+    assert primary_decided([a, b], 0, 3.0)
+    assert not primary_decided([a, {**b, "altitude_deficit": 2.0}], 0, 3.0)      # too close to tell
+    walker = {"target": 2, "t_first_s": 0.0, "t_last_s": 15.0, "log_likelihood_ratio_air_vs_ground": -40.0}
+    lone = {k: v for k, v in b.items() if k not in ("altitude_deficit", "best_altitude_m")}
+    assert choose_primary([lone, walker], 2, site)[0] == 1 and primary_decided([lone, walker], 1, 3.0)
+
+
+def test_multi_trust_names_each_doubt():
+    """MultiResult.trust (what `dtrack track --targets multi` writes as trustworthy / why): each
+    of the integrity doubts, the crossing test's doubts and the height decision is a reason."""
+    from dtrack.backend.multi import MultiResult
+    t = np.arange(0.0, 10.0001, 0.05)
+    tracks = Tracks({3: _track(t, [0.0, 0.0], [1.0, 0.0])}, primary=3)
+    target = {"target": 3, "t_first_s": 0.0, "t_last_s": 10.0, "chi_square_passed": True}
+    clean = {"targets": [target], "primary_decided": True, "primary_integrity": [], "primary_crossings": []}
+    config = BackendConfig(mode="batch")
+    assert MultiResult(tracks, np.zeros(0, int), [], clean).trust(config) == (True, [])
+    doubt = "where the drone's Dopplers (target 3) meet target 1's at receiver rx2 ..."
+    ok, why = MultiResult(tracks, np.zeros(0, int), [], {**clean, "primary_crossings": [doubt],
+                                                         "primary_decided": False}).trust(config)
+    assert not ok and doubt in why and any("not decided" in w for w in why)
+    ok, why = MultiResult(Tracks({}, None), np.zeros(0, int), [], clean).trust(config)
+    assert not ok
+
+
 def _walker_scene_from_truth(seed, duration_s=10.0):
     """A drone and a walker (four receivers): the tracker's movers solved from the truth on
     their own detections, and the scene's true Dopplers."""
