@@ -18,8 +18,12 @@ to truths, per-truth p90, id switches, false tracks, GOSPA with c = 5 m), the
 bound of every mover from its own detections
 (:func:`dtrack.evaluate.multi.mover_bound_p90_m`), and the single-target
 path on the strongest detection per receiver and instant (what a front end
-that keeps one echo hands on).  Rows go to ``OUT/runs.json``, the table to
-stdout and ``OUT/summary.json``.  Targets (issue 10): drone p90 within 1.2x
+that keeps one echo hands on).  Each run's ``trustworthy`` and ``why`` are
+:meth:`dtrack.backend.multi.MultiResult.trust`, the function ``dtrack track
+--targets multi`` writes them with, so the summary counts the runs whose
+drone track is wrong (captured > 1 s, or p90 over 5 m) and trusted
+(``runs_trusted_while_wrong``: the overconfident outcome).  Rows go to
+``OUT/runs.json``, the table to stdout and ``OUT/summary.json``.  Targets (issue 10): drone p90 within 1.2x
 of the drone-only scene of the same seed; 0 runs where the drone's track
 follows another mover for more than 1 s; every mover in view >= 5 s tracked
 with p90 within 2x its bound; <= 1 id switch and <= 1 false track per minute.
