@@ -171,8 +171,10 @@ class MultiResult:
         single-target tracker raise a doubt (``primary_integrity``,
         :meth:`MultiTracker.integrity`); another association of the drone's
         detections where its Dopplers cross another mover's is not clearly
-        worse (``primary_crossings``, :meth:`MultiTracker.crossing_doubts`);
-        the track spans fewer than ``config.min_trust_span_s`` seconds.
+        worse (``primary_crossings``, :meth:`MultiTracker.resolve_crossings`);
+        for a second or more at one of its ends the drone's track rests on
+        exactly as many receivers as it needs, none redundant (``primary_unchecked``,
+        :func:`unchecked_spans`); the track spans fewer than ``config.min_trust_span_s`` seconds.
         """
         info = self.info
         if self.tracks.primary is None:
@@ -187,6 +189,7 @@ class MultiResult:
         why.extend(f"the drone's detections tracked alone by the single-target tracker: {w}"
                    for w in info.get("primary_integrity", []))
         why.extend(info.get("primary_crossings", []))
+        why.extend(info.get("primary_unchecked", []))
         span = target["t_last_s"] - target["t_first_s"]
         if span < config.min_trust_span_s:
             why.append(f"too short a track: {span:.1f} s, fewer than {config.min_trust_span_s:g} s")
@@ -813,9 +816,19 @@ class MultiTracker:
         decided = primary_decided(targets, primary, self.multi.primary_min_llr) if self.dim == 2 else True
         j_primary = next((j for j, mv in enumerate(self.movers) if mv.target == primary), None)
         integrity = self.integrity(j_primary) if j_primary is not None else []
+        unchecked = []
+        if j_primary is not None:
+            mv, rows = self.movers[j_primary], np.flatnonzero(self.owner == j_primary)
+            for a, b, n in unchecked_spans(self.det.t_s[rows], self.det.receiver[rows], self.site.receiver_ids,
+                                           mv.t_s[0], mv.t_s[-1], self.step_s, self.dim + 1,
+                                           self.multi.end_occupancy, at_ends_s=1.0):
+                unchecked.append(f"from {a:.1f} to {b:.1f} s, at an end of the drone's track, it rests on {n} "
+                                 "receivers' Dopplers (none redundant: it fits them whatever its course, so no "
+                                 "test checks it there)")
         owner_ids = np.array([self.movers[o].target if o >= 0 else -1 for o in self.owner], dtype=int)
         info = {"targets": targets, "primary": primary, "primary_reason": reason, "primary_decided": decided,
                 "primary_integrity": integrity, "primary_crossings": list(self.crossing_doubts),
+                "primary_unchecked": unchecked,
                 "crossing_swaps": self.crossing_swaps,
                 "births": self.births,
                 "false_alarms": int((self.owner < 0).sum()), "detections": int(len(self.det)),
@@ -921,6 +934,72 @@ def refined_dead_reckoning_score(problem, starts_m, spacing_m: float, keep: int 
         best = min(best, float(score.min()))
         h /= 4
     return best
+
+
+def unchecked_spans(t_s, receiver, receiver_ids, t_first_s: float, t_last_s: float, step_s: float,
+                    need: int, occupancy: float, min_span_s: float = 1.0,
+                    at_ends_s: float | None = None) -> list[tuple[float, float, int]]:
+    """Where a track rests on fewer receivers than it needs for a redundant Doppler, s.
+
+    A 2-D track at a known altitude is fixed by 2 receivers' Dopplers and
+    checked by a third: with only 2 it fits any echoes exactly, so a track
+    that has drifted onto a wrong course passes every chi-square test there
+    (issue 10, walker-car seed 5: the drone's track lost one receiver's echoes
+    at 11 s, fitted the other two and drifted 15 m with a sigma of 0.3 m).
+    A receiver counts over one second when at least ``occupancy`` of its
+    instants hold one of the track's detections.
+
+    Parameters
+    ----------
+    t_s, receiver : ndarray, shape (n,)
+        The track's detections.
+    receiver_ids : sequence of str
+    t_first_s, t_last_s, step_s : float
+        The track's span and the instants' spacing, s.
+    need : int
+        Receivers for one redundant Doppler (dimension + 1).
+    occupancy : float
+    min_span_s : float
+        Shorter stretches are not reported, s.
+    at_ends_s : float, optional
+        Only the stretches that begin or end within this of the track's ends:
+        inside the track checked data on both sides bracket a stretch (a
+        course that drifted there would not meet them again), at an end
+        nothing does.  In the simulator's true association of the drone,
+        15 s scenes, seeds 0-49, such end stretches occur in 3 of 50
+        (four-receivers) and 8 of 50 (paper) flights, any stretch in 10 and 30.
+
+    Returns
+    -------
+    list of (first, last, receivers)
+        The stretches with exactly ``need - 1`` receivers (with fewer the
+        track is not determined: it coasts, its covariance growing).
+    """
+    w = max(int(round(1.0 / step_s)), 1)
+    n = int(round((t_last_s - t_first_s) / step_s)) + 1
+    if n < w:
+        return []
+    k = np.clip(np.round((np.asarray(t_s) - t_first_s) / step_s).astype(int), 0, n - 1)
+    count = np.zeros(n, dtype=int)
+    for rid in receiver_ids:
+        hits = np.zeros(n)
+        hits[np.unique(k[np.asarray(receiver) == rid])] = 1.0
+        inside = np.convolve(hits, np.ones(w), mode="valid")        # windows [i, i + w)
+        count[:len(inside)] += inside >= occupancy * w
+    count = count[:n - w + 1]
+    # exactly determined (need - 1 receivers): the track fits them whatever its course, with
+    # a small covariance; with fewer it is not determined and its covariance grows (coasting)
+    low = count == need - 1
+    out = []
+    edges = np.flatnonzero(np.diff(np.r_[0, low.astype(int), 0]))
+    for a, b in zip(edges[::2], edges[1::2]):
+        first, last = t_first_s + a * step_s, t_first_s + (b - 1 + w) * step_s
+        if last - first < min_span_s + 1.0 - 1e-9:
+            continue
+        if at_ends_s is not None and first - t_first_s > at_ends_s and t_last_s - last > at_ends_s:
+            continue
+        out.append((float(first), float(last), int(count[a:b].min())))
+    return out
 
 
 def _data_step(t_s) -> float:
