@@ -222,6 +222,169 @@ def test_primary_integrity_names_the_receivers_of_a_slow_misfit():
     assert any(d.startswith(f"receiver {site.receiver_ids[0]}:") and "residuals are slow" in d for d in doubts)
 
 
+def test_doppler_crossings_of_known_curves():
+    """Two lines crossing at 2.02 s (between instants), then, with no sign change, a parabola
+    that comes within 1 Hz of a constant at 6.0 s: both meetings found (the crossing at the
+    instant nearest it); a touch farther apart than ``near_hz`` is not one."""
+    from dtrack.backend.association import doppler_crossings
+    t = np.round(np.arange(0.0, 8.0001, 0.05), 6)
+    a = np.where(t < 4.0, 10.1 - 5.0 * t, -9.9)
+    b = np.where(t < 4.0, 5.0 * t - 10.1, -9.9 + 1.0 + (t - 6.0) ** 2)
+    got = doppler_crossings(t, a, b, near_hz=3.0)
+    np.testing.assert_allclose(got, [2.0, 6.0])
+    np.testing.assert_allclose(doppler_crossings(t, a, b, near_hz=0.5), [2.0])
+    assert len(doppler_crossings(t, a + 100.0, b, near_hz=3.0)) == 0
+
+
+def test_birth_score_at_low_noise_is_set_by_the_noise_not_the_grid():
+    """Births at 0.2 Hz noise (issue 10: "no birth proposal passed its test", 4 per dof against
+    a limit of 3): the drone's own detections over 8 s, dead-reckoned from the 4 m grid, can
+    score several times the noise's chi-square per dof, because a start up to 2.8 m off makes
+    every redundant Doppler miss by a fraction of a hertz.  Refined about the grid's best points
+    the score per dof is that of the noise alone (chi-square: about 1), below the birth limit,
+    on every seed; the coarse grid alone overstates it by 2x or more on some."""
+    from dtrack.backend.graph import build_problem
+    from dtrack.backend.initialiser import candidate_grid, dead_reckon, search_region
+    from dtrack.backend.multi import MultiConfig, refined_dead_reckoning_score
+    from dtrack.sim.movers import DetectionSimConfig
+    from dtrack.types import DopplerMeasurements
+    worst_coarse = 0.0
+    for seed in (0, 1, 2):
+        site, movers, rng = make_scene("drone", seed, layout="four-receivers", duration_s=8.0)
+        det, src = simulate_detections(site, movers, rng, 8.0, DetectionSimConfig(noise_hz=0.2))
+        rows = np.flatnonzero(src == 0)
+        meas = DopplerMeasurements(det.t_s[rows], det.receiver[rows], det.doppler_hz[rows])
+        problem = build_problem(site, meas, BackendConfig(mode="batch", noise_hz=0.2), step_s=0.05)
+        lo, hi = search_region(site, 2, MultiConfig().birth_margin_m)
+        grid = candidate_grid(lo, hi, 4.0)
+        coarse = float(dead_reckon(problem, grid)[1].min())
+        fine = refined_dead_reckoning_score(problem, grid, 4.0)
+        # redundant Dopplers: per instant its Dopplers less the velocity's two components
+        dof = len(rows) - 2 * len(np.unique(np.round(problem.t_s, 6)))
+        assert fine <= coarse
+        assert 0.7 < fine / dof < 1.5, (seed, fine / dof)
+        worst_coarse = max(worst_coarse, coarse / fine)
+    assert worst_coarse > 2.0          # the grid alone overstates it (what the refinement is for)
+
+
+def test_several_flying_movers_the_drone_is_the_one_at_the_site_altitude():
+    """Two drones: both are explained far better in the air than on the ground, by ratios that
+    depend on their geometry (the second drone's is the larger here).  The drone is the one
+    whose cost at the site's altitude is nearest its best (altitude deficit), decided only when
+    the other's deficit is larger by ``primary_min_llr``; one flying mover keeps the ratio test."""
+    from dtrack.backend.multi import choose_primary, primary_decided
+    from dtrack.sim.scenarios import make_site
+    site = make_site("four-receivers", 12.0)
+    a = {"target": 0, "t_first_s": 0.0, "t_last_s": 15.0, "log_likelihood_ratio_air_vs_ground": 114.0,
+         "altitude_deficit": 0.2, "best_altitude_m": 12.0}
+    b = {"target": 1, "t_first_s": 0.0, "t_last_s": 15.0, "log_likelihood_ratio_air_vs_ground": 144.0,
+         "altitude_deficit": 9.0, "best_altitude_m": 13.5}
+    primary, reason = choose_primary([a, b], 2, site)
+    assert primary == 0 and "nearest the site's altitude" in reason
+    assert primary_decided([a, b], 0, 3.0)
+    assert not primary_decided([a, {**b, "altitude_deficit": 2.0}], 0, 3.0)      # too close to tell
+    walker = {"target": 2, "t_first_s": 0.0, "t_last_s": 15.0, "log_likelihood_ratio_air_vs_ground": -40.0}
+    lone = {k: v for k, v in b.items() if k not in ("altitude_deficit", "best_altitude_m")}
+    assert choose_primary([lone, walker], 2, site)[0] == 1 and primary_decided([lone, walker], 1, 3.0)
+
+
+def test_multi_trust_names_each_doubt():
+    """MultiResult.trust (what `dtrack track --targets multi` writes as trustworthy / why): each
+    of the integrity doubts, the crossing test's doubts and the height decision is a reason."""
+    from dtrack.backend.multi import MultiResult
+    t = np.arange(0.0, 10.0001, 0.05)
+    tracks = Tracks({3: _track(t, [0.0, 0.0], [1.0, 0.0])}, primary=3)
+    target = {"target": 3, "t_first_s": 0.0, "t_last_s": 10.0, "chi_square_passed": True}
+    clean = {"targets": [target], "primary_decided": True, "primary_integrity": [], "primary_crossings": []}
+    config = BackendConfig(mode="batch")
+    assert MultiResult(tracks, np.zeros(0, int), [], clean).trust(config) == (True, [])
+    doubt = "where the drone's Dopplers (target 3) meet target 1's at receiver rx2 ..."
+    ok, why = MultiResult(tracks, np.zeros(0, int), [], {**clean, "primary_crossings": [doubt],
+                                                         "primary_decided": False}).trust(config)
+    assert not ok and doubt in why and any("not decided" in w for w in why)
+    ok, why = MultiResult(Tracks({}, None), np.zeros(0, int), [], clean).trust(config)
+    assert not ok
+
+
+def test_unchecked_spans_where_a_track_rests_on_two_receivers():
+    """Four receivers 0-5 s, two (rx1, rx2) 5-8 s, one 8-10 s: a 2-D track is exactly determined
+    by two receivers (nothing checks it) from about 5 to 8 s; with one it is not determined
+    (it coasts), with four it is checked."""
+    from dtrack.backend.multi import unchecked_spans
+    t = np.round(np.arange(0.0, 10.0001, 0.05), 6)
+    t_s, rx = [], []
+    for rid, end in (("rx1", 10.0), ("rx2", 8.0), ("rx3", 5.0), ("rx4", 5.0)):
+        t_s.append(t[t < end - 1e-9]); rx.append(np.full((t < end - 1e-9).sum(), rid))
+    t_s, rx = np.concatenate(t_s), np.concatenate(rx)
+    ids = ["rx1", "rx2", "rx3", "rx4"]
+    got = unchecked_spans(t_s, rx, ids, 0.0, 10.0, 0.05, 3, 0.4)
+    assert len(got) == 1 and got[0][2] == 2
+    assert 4.5 <= got[0][0] <= 5.0 and 8.0 <= got[0][1] <= 8.7
+    # inside the track (checked data on both sides) it is not reported with at_ends_s; at the end it is
+    assert unchecked_spans(t_s, rx, ids, 0.0, 10.0, 0.05, 3, 0.4, at_ends_s=1.0) == []
+    tail = t_s < 8.0
+    got = unchecked_spans(t_s[tail], rx[tail], ids, 0.0, 7.95, 0.05, 3, 0.4, at_ends_s=1.0)
+    assert len(got) == 1 and got[0][1] == pytest.approx(7.95, abs=0.06)
+    assert unchecked_spans(t_s[t_s < 5.0], rx[t_s < 5.0], ids, 0.0, 4.95, 0.05, 3, 0.4) == []
+    assert unchecked_spans(t_s[rx == "rx1"], rx[rx == "rx1"], ids, 0.0, 10.0, 0.05, 3, 0.4) == []
+
+
+def _walker_scene_from_truth(seed, duration_s=10.0):
+    """A drone and a walker (four receivers): the tracker's movers solved from the truth on
+    their own detections, and the scene's true Dopplers."""
+    from dtrack.backend.multi import MultiConfig, MultiTracker, Mover
+    site, movers, rng = make_scene("walker", seed, layout="four-receivers", duration_s=duration_s)
+    det, src = simulate_detections(site, movers, rng, duration_s)
+    mt = MultiTracker(site, det, BackendConfig(mode="batch"), MultiConfig())
+    truths = truths_of(movers)
+    solved = []
+    for m, alt in ((0, site.target_altitude_m), (1, 1.0)):
+        t, p = truths[m].t_s, truths[m].position_m[:, :2]
+        x = np.hstack([p, np.gradient(p, t, axis=0)])
+        solved.append(mt.solve(Mover(m, alt, np.flatnonzero(src == m), t, x), np.flatnonzero(src == m)))
+    mt.movers, mt.owner, mt.next_id = solved, src.copy(), 2
+    return site, movers, det, src, mt, truths
+
+
+def _drone_p90_m(mover, truth):
+    from dtrack.evaluate.metrics import error_quantile_m, position_errors_m
+    from dtrack.types import Truth
+    track = Track(mover.t_s, mover.x[:, :2], mover.x[:, 2:], np.zeros((len(mover.t_s), 2, 2)))
+    _, e = position_errors_m(track, Truth(truth.t_s, truth.position_m[:, :2]))
+    return error_quantile_m(e, 0.9)
+
+
+def test_crossing_test_corrects_a_swap_where_drone_and_walker_dopplers_cross():
+    """Issue 10's overconfidence: where the drone's and a walker's Dopplers cross at one receiver,
+    the association can continue each curve with the other's tail.  Built from the situation
+    (seed 2: the true curves cross at rx2): with the tails swapped there, the EM keeps dozens of
+    the walker's echoes in the drone's track (metres off); the crossing test solves the swapped
+    association, finds it cheaper, takes it, and the drone's track is back within 0.3 m of the
+    truth.  On the right association no alternative is cheaper and none is left undecided."""
+    from dtrack.backend.association import doppler_crossings
+    from dtrack.sim.doppler import mean_dopplers_hz
+    site, movers, det, src, mt, truths = _walker_scene_from_truth(2)
+    best, doubts = mt.test_crossings(0)
+    assert best is None and doubts == []
+    good = _drone_p90_m(mt.movers[0], truths[0])
+    # where the true Dopplers cross (independent of the tracker's predictions)
+    t = np.arange(0.5, 9.5, 0.05)
+    f0, f1 = (mean_dopplers_hz(site, movers[m].path, t, 0.5) for m in (0, 1))
+    meets = {rid: doppler_crossings(t, f0[i], f1[i], 3.0) for i, rid in enumerate(site.receiver_ids)}
+    rid, t_c = next((r, m[0]) for r, m in meets.items() if len(m))
+    wrong = mt.swapped_owner(0, 1, (rid,), t_c, 10.0)
+    mt.owner = wrong
+    mt.movers = [mt.solve(mt.movers[j], np.flatnonzero(wrong == j)) for j in (0, 1)]
+    mt.iterate()
+    assert ((mt.owner == 0) & (src == 1)).sum() > 20          # the EM alone keeps the swap
+    assert _drone_p90_m(mt.movers[0], truths[0]) > 1.0
+    doubts = mt.resolve_crossings(0)
+    assert mt.crossing_swaps and all(s["cost_change"] < 0 for s in mt.crossing_swaps)
+    assert ((mt.owner == 0) & (src == 1)).sum() <= 10
+    assert _drone_p90_m(mt.movers[0], truths[0]) < max(0.3, 1.5 * good)
+    assert doubts == []
+
+
 # ------------------------------------------------------------------- figures
 
 def _axes_box(rgb, colour):
