@@ -109,9 +109,9 @@ def run_seed(seed: int, args) -> dict:
             rec[mode] = {"error": f"{type(exc).__name__}: {exc}"}
             continue
         wall = time.perf_counter() - t0
-        truth_part = summary.get("truth", {})
         step = summary["step_s"]
-        bound = cramer_rao_bound(site, meas, truth, noise_hz=truth_part["tracker_sigma_hz"],
+        # the bound of the told noise (the ideal model: no vertical motion), as before
+        bound = cramer_rao_bound(site, meas, truth, noise_hz=scene.noise_hz,
                                  window_s=config.window_s, motion=ConstantVelocity(config.accel_psd_m2ps3),
                                  step_s=step, filtering=(mode == "online"))
         final = _scores(read_track(out / "track.csv"), truth, bound.smoothing_cov_m2, bound.t_s[0], step,

@@ -58,6 +58,26 @@ residuals of gross outliers (beyond ``reject_sigma`` robust sigmas, from the
 median absolute deviation of the leverage-standardised residuals) are left
 out of the sums; ``tau`` is never below 1.
 
+Vertical motion
+---------------
+In 2-D at a known altitude each Doppler also carries the error of the
+target's unmodelled vertical velocity, variance ``theta u_i`` with
+``theta = sigma_vz^2`` and ``u_i = C(0) g_i^2 / sigma_vz^2``
+(:class:`~dtrack.backend.models.VerticalMotion`, ``g_i`` the Doppler's
+vertical sensitivity at the track).  ``theta`` is a further variance
+component, estimated by the moment equation of the same residuals and
+redundancies (``E[e_i^2] = r_i (s_i^2 + theta u_i)``), weighted by ``u_i``:
+
+.. math::
+
+    \hat\theta = \frac{\sum_i u_i (e_i^2 - r_i s_i^2)}{\sum_i u_i^2 r_i}
+
+set to 0 unless it exceeds three of its standard errors (Gaussian
+residuals, each receiver's effective count ``tau``), so a flight that holds
+its altitude gets no vertical part; the receivers' noise components are
+then ``s_g^2 = sum_g (e_i^2 - r_i theta u_i) / sum_g r_i``.  It is estimated
+with the noise (phase A), from :data:`MIN_DOF` degrees of freedom on.
+
 References
 ----------
 W. Förstner, "Ein Verfahren zur Schätzung von Varianz- und
@@ -145,6 +165,9 @@ class Calibration:
     rounds: int = 0
     converged: bool = True
     window_count: float = 1.0
+    #: The vertical velocity's standard deviation used, m/s (None: the problem's own).
+    vertical_speed_std_mps: float | None = None
+    estimated_vertical: bool = False
 
     def sigma_hz(self, receiver_index) -> np.ndarray:
         """Each Doppler's factor sigma ``s_g sqrt(tau_g)``, Hz."""
@@ -163,12 +186,19 @@ class Calibration:
         return {"receivers": rx, "accel_psd_m2ps3": float(self.accel_psd_m2ps3),
                 "motion_dof": float(self.motion_dof), "estimated_noise": self.estimated_noise,
                 "estimated_motion": self.estimated_motion, "rounds": self.rounds,
-                "converged": self.converged}
+                "converged": self.converged,
+                **({} if self.vertical_speed_std_mps is None else
+                   {"vertical_speed_std_mps": float(self.vertical_speed_std_mps),
+                    "estimated_vertical": self.estimated_vertical})}
 
 
 def apply(problem: Problem, calibration: Calibration) -> Problem:
-    """``problem`` with the calibration's factor sigmas and motion intensity."""
-    return replace(problem, sigma_hz=calibration.sigma_hz(problem.receiver_index),
+    """``problem`` with the calibration's factor sigmas (its noise, and its vertical
+    motion on the problem's vertical sensitivities) and motion intensity."""
+    vertical = problem.vertical
+    if vertical is not None and calibration.vertical_speed_std_mps is not None:
+        vertical = replace(vertical, sigma_mps=float(calibration.vertical_speed_std_mps))
+    return replace(problem.with_noise(calibration.sigma_hz(problem.receiver_index), vertical),
                    motion=ConstantVelocity(float(calibration.accel_psd_m2ps3)))
 
 
@@ -307,7 +337,8 @@ def effective_count(t_s, residual_hz, max_lag: int | None = None) -> float:
 
 def calibrate(problem: Problem, x, *, estimate_noise: bool, estimate_motion: bool,
               noise_model: str = "estimated", reject_sigma: float = 4.0, max_iterations: int = 50,
-              start: Calibration | None = None) -> tuple[Problem, np.ndarray, Calibration]:
+              start: Calibration | None = None, estimate_vertical: bool = False
+              ) -> tuple[Problem, np.ndarray, Calibration]:
     """Estimate the noise components and q, re-solving the track (module doc).
 
     Parameters
@@ -331,6 +362,10 @@ def calibrate(problem: Problem, x, *, estimate_noise: bool, estimate_motion: boo
         Levenberg-Marquardt iterations per re-solve.
     start : Calibration, optional
         Starting values (a previous calibration), instead of ``problem``'s.
+    estimate_vertical : bool
+        Estimate the vertical velocity's standard deviation (module doc; 2-D
+        problems with a vertical motion only).  Its sensitivities are made
+        anew at each round's track either way.
 
     Returns
     -------
@@ -353,7 +388,7 @@ def calibrate(problem: Problem, x, *, estimate_noise: bool, estimate_motion: boo
     else:
         s_g = np.full(nr, np.nan)
         for g in np.flatnonzero(present):
-            s_g[g] = float(np.median(problem.sigma_hz[ri == g]))
+            s_g[g] = float(np.median(problem.noise_sigma[ri == g]))
         tau_fixed = np.ones(nr)
         if noise_model == "overlap":
             # the fixed overlap model: N stays, the noise under it is estimated
@@ -363,8 +398,17 @@ def calibrate(problem: Problem, x, *, estimate_noise: bool, estimate_motion: boo
     tau = tau_fixed.copy()
     dof = np.zeros(nr)
     motion_dof = 0.0
-    calib = Calibration(ids, s_g, tau, q, dof, motion_dof, estimate_noise, estimate_motion)
-    if not (estimate_noise or estimate_motion):
+    vertical = problem.vertical if problem.dim == 2 else None
+    estimate_vertical = bool(estimate_vertical and vertical is not None)
+    sv = None if vertical is None else float(vertical.sigma_mps if start is None or
+                                             start.vertical_speed_std_mps is None else start.vertical_speed_std_mps)
+
+    def calibration(rounds=0, converged=True, window_count=1.0):
+        return Calibration(ids, s_g, tau, q, dof, motion_dof, estimate_noise, estimate_motion, rounds, converged,
+                           window_count, sv, estimate_vertical)
+
+    calib = calibration()
+    if not (estimate_noise or estimate_motion or estimate_vertical):
         return apply(problem, calib), x, calib
     x = np.array(x, dtype=float)
     converged = False
@@ -374,14 +418,15 @@ def calibrate(problem: Problem, x, *, estimate_noise: bool, estimate_motion: boo
     # slow noise of some receivers (two Dopplers fit any planar velocity),
     # leaving white, small residuals: slow noise would be read as motion and
     # the noise as small; the pooled floor below guards against that too.
-    phases = [p for p, on in (("A", estimate_noise), ("B", estimate_motion)) if on]
+    phases = [p for p, on in (("A", estimate_noise or estimate_vertical), ("B", estimate_motion)) if on]
     s_start = s_g.copy()
+    sv_start = sv
     rounds = 0
     for phase in phases:
         for _ in range(MAX_ROUNDS):
             rounds += 1
-            pr = apply(problem, Calibration(ids, s_g, tau, q, dof, motion_dof, estimate_noise,
-                                            estimate_motion))
+            # the vertical sensitivities at this round's starting track
+            pr = apply(problem.with_vertical(x), calibration())
             x = levenberg_marquardt(pr, x, max_iterations=max_iterations).x
             try:
                 lev, b = row_leverages(pr, x)
@@ -389,19 +434,27 @@ def calibrate(problem: Problem, x, *, estimate_noise: bool, estimate_motion: boo
                 break  # the data do not determine the track: keep the last values
             err, _ = pr.doppler_residuals(x)
             red = np.clip(1.0 - lev, 0.0, 1.0)
-            new_s, new_tau, new_q = s_g.copy(), tau.copy(), q
+            new_s, new_tau, new_q, new_sv = s_g.copy(), tau.copy(), q, sv
+            # raw vertical variance per unit theta = sigma_vz^2 (zeros without one)
+            unit = (pr.vertical_variance_hz2(vertical=replace(vertical, sigma_mps=1.0))
+                    if vertical is not None else np.zeros(m))
+            theta = 0.0 if sv is None else sv * sv
             ss, rs = np.zeros(nr), np.zeros(nr)
+            inl = np.zeros(m, dtype=bool)
             for g in np.flatnonzero(present):
                 sel = ri == g
                 e, r = err[sel], red[:m][sel]
                 inlier = _inliers(e, r, reject_sigma)
+                inl[sel] = inlier
                 rsum = float(r[inlier].sum())
                 if measure_tau:
                     new_tau[g] = effective_count(problem.t_s[sel], np.where(inlier, e, np.nan))
                 dof[g] = rsum / new_tau[g]
                 # the variance needs enough degrees of freedom; a measured
-                # correlation only ever inflates the sigma
-                ss[g], rs[g] = float(np.sum(e[inlier] ** 2)), rsum
+                # correlation only ever inflates the sigma; the vertical
+                # motion's part of the residuals is not the noise's
+                excess = e[inlier] ** 2 - r[inlier] * theta * unit[sel][inlier]
+                ss[g], rs[g] = max(float(np.sum(excess)), 1e-12 * float(np.sum(e[inlier] ** 2))), rsum
                 if estimate_noise and rsum > 0:
                     new_s[g] = float(np.sqrt(ss[g] / rsum))
                     if dof[g] < MIN_DOF:
@@ -417,21 +470,50 @@ def calibrate(problem: Problem, x, *, estimate_noise: bool, estimate_motion: boo
                 new_s[present] = np.maximum(new_s[present], np.sqrt(ss.sum() / rs.sum()))
                 new_tau[present] = np.max(new_tau[present])
                 dof[present] = rs[present] / new_tau[present]
+            if estimate_vertical and phase == "A":
+                new_sv = _vertical_estimate(err[inl], red[:m][inl], unit[inl], new_s[ri[inl]] ** 2, new_tau[ri[inl]],
+                                            sv_start)
             bm, rm = b[m:m + _motion_rows(pr)], red[m:m + _motion_rows(pr)]
             motion_dof = float(rm.sum())
             if phase == "B" and motion_dof >= MIN_DOF:
                 new_q = float(np.clip(q * float(bm @ bm) / motion_dof, MIN_ACCEL_PSD, MAX_ACCEL_PSD))
             change = max(np.nanmax(np.abs(new_s * np.sqrt(new_tau) / (s_g * np.sqrt(tau)) - 1.0), initial=0.0),
-                         abs(new_q / q - 1.0))
-            s_g, tau, q = new_s, new_tau, new_q
+                         abs(new_q / q - 1.0),
+                         0.0 if sv is None or max(sv, new_sv) == 0 else abs(new_sv - sv) / max(sv, new_sv))
+            s_g, tau, q, sv = new_s, new_tau, new_q, new_sv
             converged = bool(change < TOLERANCE)
             if converged:
                 break
-    calib = Calibration(ids, s_g, tau, q, dof, motion_dof, estimate_noise, estimate_motion, rounds, converged,
-                        overlap_factor(problem.config.window_s, problem.grid.step_s))
-    pr = apply(problem, calib)
+    calib = calibration(rounds, converged, overlap_factor(problem.config.window_s, problem.grid.step_s))
+    pr = apply(problem.with_vertical(x), calib)
     x = levenberg_marquardt(pr, x, max_iterations=max_iterations).x
     return pr, x, calib
+
+
+def startup_vertical(problem: Problem, x, noise_model: str, reject_sigma: float = 4.0,
+                     max_iterations: int = 50) -> Problem:
+    """An online start-up's problem with its vertical motion estimated from its own
+    Dopplers at the track ``x`` (noise and q as they are; module doc), or as it is
+    without a vertical motion."""
+    if not problem.has_vertical:
+        return problem
+    pr, _, _ = calibrate(problem, x, estimate_noise=False, estimate_motion=False, noise_model=noise_model,
+                         reject_sigma=reject_sigma, max_iterations=max_iterations, estimate_vertical=True)
+    return pr
+
+
+def _vertical_estimate(e, redundancy, unit, noise_var, tau, start: float) -> float:
+    """``sqrt(theta)`` of the module doc from the inliers' residuals ``e`` (Hz), their
+    redundancies, raw vertical variances per unit ``theta`` (Hz^2 per (m/s)^2), raw
+    noise variances (Hz^2) and effective counts; ``start`` when the data are too few."""
+    r = np.asarray(redundancy, dtype=float)
+    if r.sum() < MIN_DOF or not np.any(unit > 0):
+        return start
+    den = float(np.sum(unit * unit * r))
+    theta = float(np.sum(unit * (e * e - r * noise_var))) / den
+    # its standard error for Gaussian residuals, each counted tau times
+    se = float(np.sqrt(2.0 * np.sum((unit * r * (noise_var + max(theta, 0.0) * unit)) ** 2 * tau))) / den
+    return float(np.sqrt(theta)) if theta > 3.0 * se else 0.0
 
 
 def _motion_rows(problem: Problem) -> int:

@@ -50,6 +50,20 @@ class BackendConfig:
                                      "further.", choices=NOISE_MODELS)
     accel_psd_m2ps3: float = param(1.0, "Motion intensity q: spectral density of the white-noise acceleration "
                                    "per axis; the starting value when estimate_motion is on.", unit="m^2/s^3", gt=0)
+    vertical_speed_std_mps: float = param(0.5, "2-D tracking at the site's known altitude: standard deviation of "
+                                          "the target's vertical velocity, a zero-mean Gauss-Markov process the "
+                                          "tracker does not estimate; each Doppler's factor carries the error it "
+                                          "causes through the receiver's vertical sensitivity (its overlap in "
+                                          "time counted, dtrack.backend.models.VerticalMotion).  The default is "
+                                          "a multirotor holding its altitude (0.4-0.7 m/s rms in the simulator's "
+                                          "real-dynamics flights); the starting value when estimate_vertical is "
+                                          "on; 0: none.", unit="m/s", ge=0)
+    vertical_tau_s: float = param(1.0, "Correlation time of that vertical velocity (a multirotor's altitude "
+                                  "loop and wobble: periods of 0.5-2 s).", unit="s", gt=0)
+    estimate_vertical: bool = param(True, "Estimate vertical_speed_std_mps from the residuals (a variance "
+                                    "component beside each receiver's noise, dtrack.backend.calibration): "
+                                    "online on the start-up's Dopplers, then on the whole segment in the "
+                                    "final smoothing and in batch.")
     estimate_noise: bool | None = param(None, "Estimate each receiver's Doppler noise from the residuals "
                                         "(variance components with their degrees of freedom) and, under "
                                         "noise_model estimated, the correlation of consecutive Dopplers; "

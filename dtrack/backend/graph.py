@@ -35,6 +35,13 @@ it by ``sqrt(w(r))`` as GTSAM's ``noiseModel.Robust`` does); motion
 ``R_q [p_{k+1} - p_k - dt v_k; v_{k+1} - v_k]`` with ``R_q^T R_q = Q^{-1}``;
 clock ``d_r / sigma_c``.
 Cost ``= sum rho(r) + 1/2 |motion|^2 (+ 1/2 |clock|^2 + priors)``, GTSAM's ``graph.error``.
+
+Vertical motion (2-D at the known altitude): ``sigma_hz`` is then
+``sqrt(noise_sigma_hz^2 + C(0) g^2)``, the vertical velocity's error
+carried by each Doppler (:class:`dtrack.backend.models.VerticalMotion`),
+``g`` its vertical sensitivity at a track (:meth:`Problem.with_vertical`:
+the sigmas are made at a track and stay fixed during a solve; the
+estimators make them anew at their starting track).
 """
 
 from __future__ import annotations
@@ -47,9 +54,9 @@ import scipy.sparse as sp
 
 from dtrack import geometry
 from dtrack.backend.config import BackendConfig
-from dtrack.backend.models import (ConstantVelocity, StateGrid, WindowLayout, infer_step_s, instants_s,
-                                   layout_windows, make_state_grid, predict_doppler,
-                                   predict_doppler_interpolated)
+from dtrack.backend.models import (ConstantVelocity, StateGrid, VerticalMotion, WindowLayout, infer_step_s,
+                                   instants_s, layout_windows, make_state_grid, predict_doppler,
+                                   predict_doppler_interpolated, vertical_velocity_sensitivity)
 from dtrack.backend.noise import effective_sigma_hz
 from dtrack.errors import InsufficientDataError, UnobservableError
 from dtrack.io.site import Site
@@ -142,6 +149,12 @@ class Problem:
     #: Per receiver: whether its windows are interpolated (None: where ``clock_free``);
     #: an offset held fixed during a solve keeps the model it is estimated with.
     clock_interp: np.ndarray | None = None
+    #: The vertical velocity's model (2-D; None: no vertical motion, ``sigma_hz`` is all noise).
+    vertical: VerticalMotion | None = None
+    #: Per measurement: the noise part of the factor sigma, Hz (None: ``sigma_hz``).
+    noise_sigma_hz: np.ndarray | None = None
+    #: Per measurement: ``dh/dv_z`` at the track the sigmas were made for, Hz per (m/s) (None: not made).
+    vertical_gain: np.ndarray | None = None
     # per-instance (never copied by :func:`dataclasses.replace`: a span has its own links)
     _motion_cache: dict = field(default_factory=dict, init=False, repr=False)
 
@@ -219,6 +232,58 @@ class Problem:
             return lay.start_offset_s[idx], lay.end_offset_s[idx]
         shift = (self.clocks - self.layout_clocks)[self.receiver_index[idx]]
         return lay.start_offset_s[idx] - shift, lay.end_offset_s[idx] - shift
+
+    # ------------------------------------------------------------ vertical motion
+
+    @property
+    def noise_sigma(self) -> np.ndarray:
+        """Each Doppler's noise sigma without the vertical motion's part, Hz."""
+        return self.sigma_hz if self.noise_sigma_hz is None else self.noise_sigma_hz
+
+    @property
+    def has_vertical(self) -> bool:
+        """Whether the factors carry a vertical motion (2-D, a positive sigma)."""
+        return self.dim == 2 and self.vertical is not None and self.vertical.sigma_mps > 0
+
+    def vertical_gains(self, x) -> np.ndarray:
+        """``dh/dv_z`` of every Doppler at the state array ``x`` (n, 2 d), Hz per (m/s)
+        (:func:`~dtrack.backend.models.vertical_velocity_sensitivity`; interpolated
+        windows as bridged from their states)."""
+        lay, d = self.layout, self.dim
+        a, b = lay.start_index, lay.end_index
+        off_a, off_b = self._bridge_offsets()
+        g = vertical_velocity_sensitivity(self._lift(x[a, :d]), self._lift_v(x[a, d:]), self._lift(x[b, :d]),
+                                          self._lift_v(x[b, d:]), off_a, off_b, self.illuminator_m,
+                                          self.receiver_m, self.wavelength_m, lay.window_s)
+        # a state not estimated (NaN): the largest sensitivity there can be, |u_tx + u_rx| / lam <= 2 / lam
+        return np.where(np.isfinite(g), g, 2.0 / self.wavelength_m)
+
+    def vertical_variance_hz2(self, gain=None, vertical=None) -> np.ndarray:
+        """The vertical motion's error variance of every Doppler, Hz^2 (zeros without one)."""
+        vertical = self.vertical if vertical is None else vertical
+        gain = self.vertical_gain if gain is None else gain
+        if gain is None or vertical is None or self.dim != 2:
+            return np.zeros(self.n_measurements)
+        return vertical.doppler_variance_hz2(gain, self.layout.window_s)
+
+    def with_vertical(self, x, vertical: VerticalMotion | None = None) -> "Problem":
+        """The factor sigmas made anew at the track ``x``: ``sqrt(noise^2 + C(0) g^2)``
+        (module doc), with ``vertical`` (this problem's by default); unchanged in 3-D or
+        without a vertical motion."""
+        vertical = self.vertical if vertical is None else vertical
+        if self.dim != 2 or vertical is None:
+            return self
+        return self.with_noise(self.noise_sigma, vertical, gain=self.vertical_gains(x))
+
+    def with_noise(self, noise_sigma_hz, vertical: VerticalMotion | None = None, gain=None) -> "Problem":
+        """The same problem with another noise sigma per Doppler (Hz) and vertical motion
+        (this problem's by default), the vertical sensitivities kept (or ``gain``)."""
+        vertical = self.vertical if vertical is None else vertical
+        noise = np.broadcast_to(np.asarray(noise_sigma_hz, dtype=float), (self.n_measurements,)).copy()
+        gain = self.vertical_gain if gain is None else gain
+        var = self.vertical_variance_hz2(gain, vertical)
+        return replace(self, sigma_hz=np.sqrt(noise ** 2 + var), noise_sigma_hz=noise, vertical=vertical,
+                       vertical_gain=gain)
 
     # ------------------------------------------------------------ GTSAM graph
 
@@ -482,7 +547,9 @@ class Problem:
         lay = self.layout
         layout = WindowLayout(lay.start_index[keep], lay.end_index[keep], lay.start_offset_s[keep],
                               lay.end_offset_s[keep], lay.window_s)
-        return replace(self, grid=self.grid if grid is None else grid, layout=layout,
+        per = {name: getattr(self, name)[keep] for name in ("noise_sigma_hz", "vertical_gain")
+               if getattr(self, name) is not None}
+        return replace(self, grid=self.grid if grid is None else grid, layout=layout, **per,
                        t_s=self.t_s[keep], doppler_hz=self.doppler_hz[keep], sigma_hz=self.sigma_hz[keep],
                        receiver_index=self.receiver_index[keep], illuminator_m=self.illuminator_m[keep],
                        receiver_m=self.receiver_m[keep], wavelength_m=self.wavelength_m[keep])
@@ -513,17 +580,22 @@ class Problem:
         on the grid from ``k_first`` on, re-indexed from 0."""
         return self.select(self.layout.start_index >= k_first).shifted(-k_first)
 
-    def doppler_factors_of(self, measurements: DopplerMeasurements) -> list:
+    def doppler_factors_of(self, measurements: DopplerMeasurements, x=None) -> list:
         """GTSAM factors of further measurements on this problem's grid.
 
         Their windows may end past the grid's last state (a live tracker adds
-        states as it goes): state indices are not clipped to the grid.
+        states as it goes): state indices are not clipped to the grid.  With
+        a vertical motion their sigmas are made at the states ``x`` (which
+        must hold their windows' states; without ``x``, noise alone).
         """
         unbounded = StateGrid(self.grid.t0_s, self.grid.step_s, UNBOUNDED_STATES)
         layout = layout_windows(unbounded, measurements.t_s, self.config.window_s)
         rows = _measurement_rows(self.site, measurements)
+        noise = np.full(len(measurements), self.noise_sigma[0])
         view = replace(self, layout=layout, t_s=measurements.t_s, doppler_hz=measurements.doppler_hz,
-                       sigma_hz=np.full(len(measurements), self.sigma_hz[0]), **rows)
+                       sigma_hz=noise, noise_sigma_hz=None, vertical_gain=None, **rows)
+        if x is not None and view.has_vertical:
+            view = view.with_vertical(x)
         return [view.doppler_factor(i) for i in range(len(measurements))]
 
 
@@ -582,8 +654,10 @@ def build_problem(site: Site, measurements: DopplerMeasurements, config: Backend
     bracket = None if clock_free is None else np.asarray(clock_free, dtype=bool)[rows["receiver_index"]]
     layout = layout_windows(grid, true_t, config.window_s, bracket=bracket)
     sigma = np.full(len(measurements), effective_sigma_hz(config, grid.step_s))
+    vertical = (VerticalMotion(config.vertical_speed_std_mps, config.vertical_tau_s)
+                if dim == 2 and config.vertical_speed_std_mps > 0 else None)
     return Problem(site=site, dim=dim, grid=grid, layout=layout, t_s=measurements.t_s.copy(),
                    doppler_hz=measurements.doppler_hz.copy(), sigma_hz=sigma,
                    motion=ConstantVelocity(config.accel_psd_m2ps3), config=config, clock_s=clock_s,
                    clock_free=None if clock_free is None else np.asarray(clock_free, dtype=bool),
-                   **rows)
+                   vertical=vertical, **rows)

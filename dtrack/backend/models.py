@@ -359,3 +359,92 @@ class ConstantVelocity:
     def process_covariance(self, dt_s: float, dim: int) -> np.ndarray:
         """Covariance of ``[w_p; w_v]`` over ``dt_s``."""
         return np.kron(white_noise_acceleration_covariance(dt_s, 1.0), self.accel_psd_m2ps3 * np.eye(dim))
+
+
+def vertical_velocity_sensitivity(p_start, v_start, p_end, v_end, offset_start_s, offset_end_s,
+                                  illuminator_m, receiver_m, wavelength_m, window_s):
+    r"""How a Doppler's model moves with an unmodelled vertical velocity ``v_z``, Hz per (m/s).
+
+    Tracking at a known altitude takes ``v_z = 0``; a target that climbs at
+    ``v_z`` over the window lies at ``z_0 -+ v_z T/2`` at the window's ends
+    (``z_0`` the known altitude at its centre), so with the chord's
+    Jacobians ``j_a = dh/dq_a``, ``j_b = dh/dq_b`` of :func:`predict_doppler`
+    (3-D, at the known altitude)
+
+    .. math::
+
+        \frac{\partial h}{\partial v_z} = \frac{T}{2}\left(j_{b,z} - j_{a,z}\right)
+            = -\frac{g_z(q_a) + g_z(q_b)}{2 \lambda}, \qquad
+        g = u_{tx} + u_{rx}
+
+    the mean of the ends' vertical sensitivities ``-(u_tx + u_rx)_z / lam``
+    (the instantaneous Doppler's ``dh/dv_z``, used as it is for ``T = 0``).
+
+    Parameters
+    ----------
+    As :func:`predict_doppler` (positions lifted to 3-D at the known altitude).
+
+    Returns
+    -------
+    ndarray, shape (...)
+        ``dh/dv_z``, Hz per (m/s).
+    """
+    _, (j_a, j_va, j_b, _) = predict_doppler(p_start, v_start, p_end, v_end, offset_start_s, offset_end_s,
+                                            illuminator_m, receiver_m, wavelength_m, window_s)
+    if window_s == 0:
+        return np.asarray(j_va)[..., 2]
+    return 0.5 * float(window_s) * (np.asarray(j_b)[..., 2] - np.asarray(j_a)[..., 2])
+
+
+@dataclass(frozen=True)
+class VerticalMotion:
+    r"""The vertical velocity of a "fixed-altitude" flight as zero-mean Gauss-Markov noise.
+
+    Tracking in 2-D at the site's known altitude takes the vertical velocity
+    as 0; a multirotor holding its altitude still bobs by a metre or two,
+    its vertical velocity a zero-mean first-order Gauss-Markov (OU) process
+    of standard deviation ``sigma`` (m/s) and correlation time ``tau`` (s):
+    ``E[v_z(t) v_z(t + s)] = sigma^2 exp(-|s| / tau)``.  Through each
+    Doppler's vertical sensitivity ``g = dh/dv_z``
+    (:func:`vertical_velocity_sensitivity`) it adds ``g m`` to the Doppler,
+    ``m`` the mean of ``v_z`` over the window ``T``, of variance
+
+    .. math::
+
+        C(0) = 2 \sigma^2 \frac{\tau^2}{T^2}\left(\frac{T}{\tau} - 1 + e^{-T/\tau}\right)
+        \quad (\sigma^2 \text{ for } T = 0), \qquad
+        \sigma_f^2 = \sigma_{noise}^2 + C(0)\, g^2
+
+    ``sigma_f`` is the factor's sigma: each Doppler weighted by its own error
+    variance.  What this leaves out is the error's correlation: in time (the
+    windows of the next ``tau / hop`` Dopplers see nearly the same ``v_z``)
+    and across receivers (one ``v_z`` for all of an instant's Dopplers).
+    Counting the temporal part in the weights (``sigma_f^2`` times the
+    Dopplers per independent one, about ``2 tau / hop`` = 40) was measured
+    and dropped: it weights the data 40 times less against the motion prior
+    and made the real-dynamics tracks worse (docs/backend.md); the emitted
+    covariance gets the correlation from the residuals instead (the long-run
+    variance factor of :mod:`dtrack.backend.integrity`).
+
+    Attributes
+    ----------
+    sigma_mps : float
+        Standard deviation of the vertical velocity, m/s (0: none).
+    tau_s : float
+        Its correlation time, s.
+    """
+
+    sigma_mps: float = 0.5
+    tau_s: float = 1.0
+
+    def window_variance_mps2(self, window_s: float) -> float:
+        """``C(0)`` of the class doc: variance of the window-mean vertical velocity, (m/s)^2."""
+        s2, tau, T = self.sigma_mps ** 2, float(self.tau_s), float(window_s)
+        if T <= 0:
+            return s2
+        return 2.0 * s2 * (tau / T) ** 2 * (T / tau - 1.0 + np.exp(-T / tau))
+
+    def doppler_variance_hz2(self, sensitivity_hz_per_mps, window_s: float) -> np.ndarray:
+        """Each Doppler's vertical error variance ``C(0) g^2``, Hz^2."""
+        g2 = np.asarray(sensitivity_hz_per_mps, dtype=float) ** 2
+        return self.window_variance_mps2(window_s) * g2

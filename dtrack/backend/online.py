@@ -39,6 +39,7 @@ import gtsam
 import numpy as np
 
 from dtrack.backend.batch import levenberg_marquardt, lm_steps, marginal_covariances, solve_batch
+from dtrack.backend.calibration import startup_vertical
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.graph import Problem, build_problem
 from dtrack.backend.hypotheses import Hypothesis, best, distinct, within
@@ -263,7 +264,8 @@ class OnlineTracker:
         shift = int(np.rint((pr.grid.t0_s - self.grid.t0_s) / self.grid.step_s))
         if shift != 0:
             raise AssertionError("grid origin moved")  # pragma: no cover
-        return pr
+        # the vertical motion's sigmas at the latest estimates
+        return pr.with_vertical(self._coasted(pr.n_states), self._head.vertical) if pr.has_vertical else pr
 
     def _ensure_x(self, n):
         if self._x.shape[0] < n:
@@ -338,6 +340,9 @@ class OnlineTracker:
         if not (np.all(np.isfinite(x)) and np.isfinite(self.init.cost)):
             raise NumericalError("the start-up found no finite solution: the Dopplers do not determine a start")
         self._x = x.copy()
+        # the vertical motion from the start-up's own Dopplers (its sigma; the factors' from here on)
+        self._head = head = replace(head, vertical=startup_vertical(
+            head, x, self.config.noise_model, self.config.reject_sigma, self.config.max_iterations).vertical)
         try:
             self._seed_smoother(head, x, first_state=0)
         except RuntimeError as exc:  # GTSAM's indeterminant system, and its kin
@@ -381,6 +386,7 @@ class OnlineTracker:
     def _seed_smoother(self, problem: Problem, x, first_state: int, prior=None):
         """A fresh smoother holding ``problem``'s graph from ``first_state`` on."""
         d = self.dim
+        problem = problem.with_vertical(x, self._head.vertical)
         self.smoother = gtsam.IncrementalFixedLagSmoother(self.config.lag_s, self._isam_params())
         n = problem.n_states
         ks = range(first_state, n)
@@ -866,7 +872,7 @@ class OnlineTracker:
 
     def _factors_of(self, batch: MeasurementBatch):
         meas = DopplerMeasurements(np.full(len(batch.doppler_hz), batch.t_s), batch.receiver, batch.doppler_hz)
-        return self._head.doppler_factors_of(meas)
+        return self._head.doppler_factors_of(meas, x=self._x)
 
     def _recover(self, batch: MeasurementBatch, exc: Exception):
         """Rebuild the smoother from a batch solve of the recent Dopplers."""

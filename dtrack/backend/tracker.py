@@ -199,11 +199,20 @@ class TrackerResult:
         count above :data:`~dtrack.backend.calibration.MISFIT_OVERLAP_FACTOR`
         times it) and so slow that fewer than
         :data:`~dtrack.backend.calibration.MIN_DOF` independent pieces remain
-        (a wrong minimum, a motion the model cannot follow).  A short capture
+        (a wrong minimum, a motion the model cannot follow); and a vertical
+        motion the data show (2-D at the known altitude: its error is carried per
+        Doppler, not its correlation).  A short capture
         whose residuals carry only the windows' correlation is not one: too
         short a capture has its own reason."""
         out = []
         for c in ([r.calibration for r in self.segments] if self.segments else [self.calibration]):
+            if c is not None and c.estimated_vertical and (c.vertical_speed_std_mps or 0.0) > 0:
+                # each Doppler carries the vertical motion's error, but not its
+                # correlation (in time, and across the receivers of an instant):
+                # the covariance does not cover the error it causes
+                out.append(f"the target moves vertically ({c.vertical_speed_std_mps:.2f} m/s rms, estimated) and "
+                           "the 2-D track at the known altitude does not model the correlation of the error "
+                           "this causes")
             if c is None or not c.estimated_noise:
                 continue
             for j, rid in enumerate(c.receiver_ids):
@@ -283,7 +292,8 @@ def calibration_step(problem: Problem, x, config: BackendConfig) -> tuple[Proble
     config = resolve_noise(config, capture=False)
     return calibrate(problem, x, estimate_noise=bool(config.estimate_noise),
                      estimate_motion=bool(config.estimate_motion), noise_model=config.noise_model,
-                     reject_sigma=config.reject_sigma, max_iterations=config.max_iterations)
+                     reject_sigma=config.reject_sigma, max_iterations=config.max_iterations,
+                     estimate_vertical=bool(config.estimate_vertical))
 
 
 def reject_outliers(site: Site, measurements: DopplerMeasurements, problem: Problem, x,
@@ -320,7 +330,8 @@ def reject_outliers(site: Site, measurements: DopplerMeasurements, problem: Prob
     err, _ = problem.doppler_residuals(x)
     noise = (calibration.noise_hz[problem.receiver_index] if calibration is not None
              else np.full(len(err), config.noise_hz))
-    keep = np.abs(err) <= config.reject_sigma * noise
+    # a Doppler's own error: its noise and the vertical motion's
+    keep = np.abs(err) <= config.reject_sigma * np.sqrt(noise ** 2 + problem.vertical_variance_hz2())
     n_rejected = int((~keep).sum())
     if config.reject_sigma <= 0 or n_rejected == 0:
         return (*solved(problem), 0)
@@ -329,11 +340,12 @@ def reject_outliers(site: Site, measurements: DopplerMeasurements, problem: Prob
     inliers = DopplerMeasurements(measurements.t_s[keep], measurements.receiver[keep],
                                   measurements.doppler_hz[keep])
     pr = build_problem(site, inliers, config, step_s=problem.grid.step_s)
-    if calibration is not None:
-        pr = apply_calibration(pr, calibration)
     if pr.grid.n != problem.grid.n or abs(pr.grid.t0_s - problem.grid.t0_s) > 1e-9:
         # rejection at the very ends changed the grid: keep the robust solution
         return (*solved(problem), 0)
+    pr = pr.with_vertical(x, problem.vertical)
+    if calibration is not None:
+        pr = apply_calibration(pr, calibration)
     return (*solved(pr), n_rejected)
 
 
@@ -376,6 +388,9 @@ def run_batch(site: Site, measurements: DopplerMeasurements, config: BackendConf
     init = initialise(problem)
     region = init.region
     results, hyps, tried = [], [], []
+    if problem.has_vertical and init.minima:
+        # one set of sigmas for every minimum (their costs are compared): at the best one's track
+        problem = problem.with_vertical(extend_by_dead_reckoning(problem, init.minima[0].x))
     # every distinct minimum of the initialiser's horizon, continued over the
     # whole track: a near-tie on the horizon is usually decided by the rest
     for h in init.minima:

@@ -118,7 +118,7 @@ def truth_metrics(result, site, measurements, truth: Truth, config) -> dict:
     # the bound on the same grid, noise model and motion the tracker used
     # (the per-Doppler sigma of its factors: inflated by the overlap under
     # noise_model = overlap)
-    sigma = float(problem.sigma_hz[0])
+    sigma = float(problem.noise_sigma[0])
     bound = cramer_rao_bound(site, measurements, truth, noise_hz=sigma,
                              window_s=config.window_s, motion=problem.motion,
                              step_s=problem.grid.step_s, filtering=result.online is not None)
