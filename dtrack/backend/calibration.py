@@ -337,7 +337,7 @@ def effective_count(t_s, residual_hz, max_lag: int | None = None) -> float:
 
 def calibrate(problem: Problem, x, *, estimate_noise: bool, estimate_motion: bool,
               noise_model: str = "estimated", reject_sigma: float = 4.0, max_iterations: int = 50,
-              start: Calibration | None = None, estimate_vertical: bool = False
+              start: Calibration | None = None, estimate_vertical: bool = True
               ) -> tuple[Problem, np.ndarray, Calibration]:
     """Estimate the noise components and q, re-solving the track (module doc).
 
@@ -420,7 +420,6 @@ def calibrate(problem: Problem, x, *, estimate_noise: bool, estimate_motion: boo
     # the noise as small; the pooled floor below guards against that too.
     phases = [p for p, on in (("A", estimate_noise or estimate_vertical), ("B", estimate_motion)) if on]
     s_start = s_g.copy()
-    sv_start = sv
     rounds = 0
     for phase in phases:
         for _ in range(MAX_ROUNDS):
@@ -438,7 +437,6 @@ def calibrate(problem: Problem, x, *, estimate_noise: bool, estimate_motion: boo
             # raw vertical variance per unit theta = sigma_vz^2 (zeros without one)
             unit = (pr.vertical_variance_hz2(vertical=replace(vertical, sigma_mps=1.0))
                     if vertical is not None else np.zeros(m))
-            theta = 0.0 if sv is None else sv * sv
             ss, rs = np.zeros(nr), np.zeros(nr)
             inl = np.zeros(m, dtype=bool)
             for g in np.flatnonzero(present):
@@ -450,11 +448,20 @@ def calibrate(problem: Problem, x, *, estimate_noise: bool, estimate_motion: boo
                 if measure_tau:
                     new_tau[g] = effective_count(problem.t_s[sel], np.where(inlier, e, np.nan))
                 dof[g] = rsum / new_tau[g]
+                ss[g], rs[g] = float(np.sum(e[inlier] ** 2)), rsum
+            theta = 0.0 if sv is None else sv * sv
+            if estimate_vertical and phase == "A":
+                theta = _vertical_component(err[inl] ** 2, red[:m][inl], unit[inl], ri[inl], s_g ** 2, new_tau,
+                                            estimate_noise, theta)
+                new_sv = float(np.sqrt(theta))
+            for g in np.flatnonzero(present):
+                # the vertical motion's part of the residuals is not the noise's
+                sel = ri == g
+                part = theta * float(np.sum((red[:m] * unit)[sel & inl]))
+                ss[g] = max(ss[g] - part, 1e-12 * ss[g])
+                rsum = rs[g]
                 # the variance needs enough degrees of freedom; a measured
-                # correlation only ever inflates the sigma; the vertical
-                # motion's part of the residuals is not the noise's
-                excess = e[inlier] ** 2 - r[inlier] * theta * unit[sel][inlier]
-                ss[g], rs[g] = max(float(np.sum(excess)), 1e-12 * float(np.sum(e[inlier] ** 2))), rsum
+                # correlation only ever inflates the sigma
                 if estimate_noise and rsum > 0:
                     new_s[g] = float(np.sqrt(ss[g] / rsum))
                     if dof[g] < MIN_DOF:
@@ -470,9 +477,6 @@ def calibrate(problem: Problem, x, *, estimate_noise: bool, estimate_motion: boo
                 new_s[present] = np.maximum(new_s[present], np.sqrt(ss.sum() / rs.sum()))
                 new_tau[present] = np.max(new_tau[present])
                 dof[present] = rs[present] / new_tau[present]
-            if estimate_vertical and phase == "A":
-                new_sv = _vertical_estimate(err[inl], red[:m][inl], unit[inl], new_s[ri[inl]] ** 2, new_tau[ri[inl]],
-                                            sv_start)
             bm, rm = b[m:m + _motion_rows(pr)], red[m:m + _motion_rows(pr)]
             motion_dof = float(rm.sum())
             if phase == "B" and motion_dof >= MIN_DOF:
@@ -502,18 +506,36 @@ def startup_vertical(problem: Problem, x, noise_model: str, reject_sigma: float 
     return pr
 
 
-def _vertical_estimate(e, redundancy, unit, noise_var, tau, start: float) -> float:
-    """``sqrt(theta)`` of the module doc from the inliers' residuals ``e`` (Hz), their
-    redundancies, raw vertical variances per unit ``theta`` (Hz^2 per (m/s)^2), raw
-    noise variances (Hz^2) and effective counts; ``start`` when the data are too few."""
+def _vertical_component(e2, redundancy, unit, group, noise_var, tau, estimate_noise: bool, start: float) -> float:
+    """``theta = sigma_vz^2`` (module doc) from the inliers' squared residuals ``e2``
+    (Hz^2), redundancies, vertical variances per unit ``theta`` and receivers
+    (``group``); ``noise_var`` and ``tau`` per receiver.  With ``estimate_noise``
+    the receivers' noise variances are unknowns of the same moment equations
+    (``sum_g e^2 = s_g^2 sum_g r + theta sum_g r u`` per receiver and the
+    ``u``-weighted one), solved together; otherwise they are ``noise_var``.
+    0 unless ``theta`` exceeds three of its standard errors; ``start`` when the
+    data are too few."""
     r = np.asarray(redundancy, dtype=float)
     if r.sum() < MIN_DOF or not np.any(unit > 0):
         return start
-    den = float(np.sum(unit * unit * r))
-    theta = float(np.sum(unit * (e * e - r * noise_var))) / den
-    # its standard error for Gaussian residuals, each counted tau times
-    se = float(np.sqrt(2.0 * np.sum((unit * r * (noise_var + max(theta, 0.0) * unit)) ** 2 * tau))) / den
-    return float(np.sqrt(theta)) if theta > 3.0 * se else 0.0
+    groups = np.unique(group) if estimate_noise else np.zeros(0, dtype=int)
+    # moments m_k = sum_i w_ki e_i^2, their model M theta, the unknowns' last one theta
+    w = np.vstack([(group == g).astype(float) for g in groups] + [unit])
+    v = np.vstack([(group == g).astype(float) for g in groups] + [unit])
+    known = np.zeros(len(e2)) if estimate_noise else noise_var[group] * r
+    M = (w * r) @ v.T
+    mom = w @ (e2 - known)
+    try:
+        sol = np.linalg.solve(M, mom)
+    except np.linalg.LinAlgError:
+        return 0.0
+    theta = float(sol[-1])
+    var_noise = (sol[:-1] @ v[:-1]) if estimate_noise else noise_var[group]
+    rho = np.maximum(var_noise, 0.0) + max(theta, 0.0) * unit
+    C = (w * (2.0 * (r * rho) ** 2 * tau[group])) @ w.T   # Gaussian e^2, each counted tau times
+    Minv = np.linalg.inv(M)
+    se = float(np.sqrt(max((Minv @ C @ Minv.T)[-1, -1], 0.0)))
+    return theta if theta > 3.0 * se else 0.0
 
 
 def _motion_rows(problem: Problem) -> int:
