@@ -64,6 +64,12 @@ class BackendConfig:
                                     "component beside each receiver's noise, dtrack.backend.calibration): "
                                     "online on the start-up's Dopplers, then on the whole segment in the "
                                     "final smoothing and in batch.")
+    vertical_online: bool = param(False, "Also give the causal (fixed-lag) track's factors the vertical motion "
+                                  "(its sigma estimated on the start-up's Dopplers when estimate_vertical is "
+                                  "on); off: the causal track weighs the Dopplers by their noise alone and the "
+                                  "final smoothing, like batch, models the vertical motion.  Off by default: "
+                                  "on the scenes bench it made the causal covariance less honest on "
+                                  "real-dynamics flights (docs/backend.md, vertical motion).")
     estimate_noise: bool | None = param(None, "Estimate each receiver's Doppler noise from the residuals "
                                         "(variance components with their degrees of freedom) and, under "
                                         "noise_model estimated, the correlation of consecutive Dopplers; "

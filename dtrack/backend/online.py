@@ -264,8 +264,10 @@ class OnlineTracker:
         shift = int(np.rint((pr.grid.t0_s - self.grid.t0_s) / self.grid.step_s))
         if shift != 0:
             raise AssertionError("grid origin moved")  # pragma: no cover
-        # the vertical motion's sigmas at the latest estimates
-        return pr.with_vertical(self._coasted(pr.n_states), self._head.vertical) if pr.has_vertical else pr
+        if self.config.vertical_online and pr.has_vertical:
+            # the vertical motion's sigmas at the latest estimates
+            return pr.with_vertical(self._coasted(pr.n_states), self._head.vertical)
+        return pr
 
     def _ensure_x(self, n):
         if self._x.shape[0] < n:
@@ -340,9 +342,10 @@ class OnlineTracker:
         if not (np.all(np.isfinite(x)) and np.isfinite(self.init.cost)):
             raise NumericalError("the start-up found no finite solution: the Dopplers do not determine a start")
         self._x = x.copy()
-        # the vertical motion from the start-up's own Dopplers (its sigma; the factors' from here on)
-        self._head = head = replace(head, vertical=startup_vertical(
-            head, x, self.config.noise_model, self.config.reject_sigma, self.config.max_iterations).vertical)
+        if self.config.vertical_online:
+            # the vertical motion from the start-up's own Dopplers (its sigma; the factors' from here on)
+            self._head = head = replace(head, vertical=startup_vertical(
+                head, x, self.config.noise_model, self.config.reject_sigma, self.config.max_iterations).vertical)
         try:
             self._seed_smoother(head, x, first_state=0)
         except RuntimeError as exc:  # GTSAM's indeterminant system, and its kin
@@ -386,7 +389,8 @@ class OnlineTracker:
     def _seed_smoother(self, problem: Problem, x, first_state: int, prior=None):
         """A fresh smoother holding ``problem``'s graph from ``first_state`` on."""
         d = self.dim
-        problem = problem.with_vertical(x, self._head.vertical)
+        if self.config.vertical_online:
+            problem = problem.with_vertical(x, self._head.vertical)
         self.smoother = gtsam.IncrementalFixedLagSmoother(self.config.lag_s, self._isam_params())
         n = problem.n_states
         ks = range(first_state, n)
@@ -872,7 +876,7 @@ class OnlineTracker:
 
     def _factors_of(self, batch: MeasurementBatch):
         meas = DopplerMeasurements(np.full(len(batch.doppler_hz), batch.t_s), batch.receiver, batch.doppler_hz)
-        return self._head.doppler_factors_of(meas, x=self._x)
+        return self._head.doppler_factors_of(meas, x=self._x if self.config.vertical_online else None)
 
     def _recover(self, batch: MeasurementBatch, exc: Exception):
         """Rebuild the smoother from a batch solve of the recent Dopplers."""

@@ -296,6 +296,19 @@ def calibration_step(problem: Problem, x, config: BackendConfig) -> tuple[Proble
                      estimate_vertical=bool(config.estimate_vertical))
 
 
+def vertical_start(problem: Problem, track, config: BackendConfig) -> Problem:
+    """A segment's problem as its final solve starts: noise alone when the vertical
+    motion is estimated (``estimate_vertical``: the calibration finds it in the
+    residuals of that solve, so a level flight is solved as without the model),
+    else the configured vertical motion's sigmas at ``track()`` (a state array)."""
+    if problem.vertical is None:
+        return problem
+    if config.estimate_vertical:
+        return replace(problem, vertical=replace(problem.vertical, sigma_mps=0.0), vertical_gain=None,
+                       sigma_hz=problem.noise_sigma, noise_sigma_hz=None)
+    return problem.with_vertical(track())
+
+
 def reject_outliers(site: Site, measurements: DopplerMeasurements, problem: Problem, x,
                     config: BackendConfig, calibration: Calibration | None = None
                     ) -> tuple[Problem, BatchResult, int]:
@@ -390,7 +403,7 @@ def run_batch(site: Site, measurements: DopplerMeasurements, config: BackendConf
     results, hyps, tried = [], [], []
     if problem.has_vertical and init.minima:
         # one set of sigmas for every minimum (their costs are compared): at the best one's track
-        problem = problem.with_vertical(extend_by_dead_reckoning(problem, init.minima[0].x))
+        problem = vertical_start(problem, lambda: extend_by_dead_reckoning(problem, init.minima[0].x), config)
     # every distinct minimum of the initialiser's horizon, continued over the
     # whole track: a near-tie on the horizon is usually decided by the rest
     for h in init.minima:
@@ -494,7 +507,8 @@ def _smooth_online(site: Site, tracker: OnlineTracker, config: BackendConfig) ->
     online, _ = tracker.finish(smooth=False)
     online = inflate_by_misfit(online, config)
     t_online = time.perf_counter()
-    problem = online.problem
+    # the final smoothing models the vertical motion, as batch does
+    problem = vertical_start(online.problem, lambda: online.x_online, config)
     smoothed = solve_batch(problem, online.x_online, max_iterations=config.max_iterations,
                            covariances=False)
     meas = DopplerMeasurements(problem.t_s, np.array(site.receiver_ids)[problem.receiver_index],
