@@ -5,11 +5,12 @@
 
 Runs :class:`dtrack.backend.online.OnlineTracker` on each Doppler case (told
 ``--noise-hz``, as bench/bench_scenes.py tells its scenes) with
-``vertical_speed_std_mps = 0`` (the baseline: no vertical model) and with the
-default (each Doppler's sigma made at the latest estimates, the vertical
-speed estimated on the start-up's Dopplers), alternating, ``--repeat`` times.
-Prints per configuration the CPU time (``process_time``) of the start-up's
-push, the mean / p99 CPU of the pushes after it, the vertical speed the
+``vertical_speed_std_mps = 0`` (the baseline: no vertical model) and with
+``vertical_online`` (each causal Doppler's sigma made at the latest
+estimates, the vertical speed estimated on the start-up's Dopplers),
+alternating, ``--repeat`` times.  Prints per configuration the CPU time
+(``process_time``) of the start-up's pushes (up to the one that completes it),
+the mean / p99 CPU of the pushes after it, the vertical speed the
 start-up estimated, and the ratios to the baseline; and the load average
 (the development machine is shared: CPU times are the figures to compare).
 """
@@ -36,13 +37,14 @@ from dtrack.types import batches_from_measurements  # noqa: E402
 
 def run(site, meas, config):
     tr = OnlineTracker(site, resolve_noise(config, capture=False))
-    cpu = []
-    for b in batches_from_measurements(meas):
+    cpu, first = [], None
+    for i, b in enumerate(batches_from_measurements(meas)):
         t0 = time.process_time()
         tr.push(b)
         cpu.append(time.process_time() - t0)
+        if first is None and tr.init is not None:
+            first = i  # the push that completed the start-up (its solve's last slice, the vertical estimate)
     cpu = np.array(cpu) * 1e3
-    first = int(np.argmax(cpu))  # the push that completed the start-up (its solve and the vertical estimate)
     after = cpu[first + 1:]
     head = tr._head
     sv = head.vertical.sigma_mps if head is not None and head.vertical is not None else 0.0
@@ -62,7 +64,8 @@ def main(argv=None):
         res = {"baseline": [], "vertical": []}
         for _ in range(args.repeat):
             for name, sv in (("baseline", 0.0), ("vertical", BackendConfig().vertical_speed_std_mps)):
-                res[name].append(run(site, meas, BackendConfig(noise_hz=args.noise_hz, vertical_speed_std_mps=sv)))
+                res[name].append(run(site, meas, BackendConfig(noise_hz=args.noise_hz, vertical_speed_std_mps=sv,
+                                                               vertical_online=sv > 0)))
         print(f"{case} (load {os.getloadavg()[0]:.1f})")
         base = {k: np.median([r[k] for r in res["baseline"]]) for k in res["baseline"][0]}
         for name, runs in res.items():

@@ -344,9 +344,9 @@ def test_normal_cases_give_the_numbers_of_before():
         s, _, meas = _case(flight, seed, t_max=7.0)
         for mode in ("online", "batch"):
             k = f"{flight}{seed}_{mode}"
-            # the defaults of that code: fixed noise and q (issue 11's calibration off)
+            # the defaults of that code: fixed noise and q (issue 11's calibration off), no vertical motion
             r = track_measurements(s, meas, BackendConfig(mode=mode, estimate_noise=False,
-                                                          estimate_motion=False))
+                                                          estimate_motion=False, vertical_speed_std_mps=0.0))
             assert np.array_equal(r.track.t_s, ref[k + "_t"])
             assert np.abs(r.track.position_m - ref[k + "_p"]).max() <= 1e-6
             cov = ref[k + "_cov"]
