@@ -166,3 +166,16 @@ def test_vertical_speed_estimated_from_the_residuals(amplitude_m):
         assert 0.4 * seen < cal.vertical_speed_std_mps < 1.2 * seen
         assert cal.to_dict()["vertical_speed_std_mps"] == cal.vertical_speed_std_mps
         assert np.all(out.sigma_hz > 0.2)
+
+
+def test_batch_estimates_the_vertical_motion_and_does_not_trust_the_track():
+    """End to end in batch: the bobbing flight's vertical motion is found and named in ``why``."""
+    from dtrack.backend.tracker import track_measurements
+    rng = np.random.default_rng(8)
+    site = make_site("paper", 10.0)
+    flight = _bobbing(make_flight("curve", rng, duration_s=15.0), 0.15, 2.0)
+    res = track_measurements(site, _measure(site, flight, 0.2, rng), BackendConfig(mode="batch", noise_hz=0.2))
+    assert res.calibration.estimated_vertical and res.calibration.vertical_speed_std_mps > 0.15
+    trusted, why = res.trust(BackendConfig(mode="batch", noise_hz=0.2))
+    assert not trusted and any("moves vertically" in w for w in why)
+    assert np.all(res.problem.sigma_hz > 0.2)
