@@ -82,8 +82,10 @@ class PageServer:
     def stop(self):
         self.state.unsubscribe(self._on_event)
         if self._loop is not None and self._stopping is not None:
-            self._loop.call_soon_threadsafe(self._stopping.set)
-            self._loop.call_soon_threadsafe(self._wake_pages)
+            try:
+                self._loop.call_soon_threadsafe(self._stop_pages)
+            except RuntimeError:      # the loop has already closed
+                pass
         if self._thread is not None:
             self._thread.join(5)
 
@@ -125,6 +127,10 @@ class PageServer:
                 loop.call_soon_threadsafe(self._wake_pages)
             except RuntimeError:      # the loop closed while stopping
                 pass
+
+    def _stop_pages(self):
+        self._stopping.set()
+        self._wake_pages()
 
     def _wake_pages(self):
         """Wake every page's push loop (a broadcast: the event is replaced for the next one)."""
