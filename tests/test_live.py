@@ -223,3 +223,23 @@ def test_a_track_point_is_pushed_at_once_with_what_waited():
         assert kinds == ["frame", "track"] and got["u"][0][1]["p"] == [1.0, 2.0]
     finally:
         server.stop()
+
+
+def test_a_session_no_radio_ever_sends_to_ends_cleanly(capture, tmp_path):
+    """Every receiver silent from start to stop (radios never connected): a session,
+    not an error. Exit 0, zero instants, untrusted, and the capture's site.json still reads back."""
+    from dtrack.io.site import read_site
+    base = free_port_block(3)
+    live = Proc(dtrack("live", capture / "site.json", "--source-base", f"zmq-pull://127.0.0.1:{base}?tags=1",
+                       "--sample-rate-hz", FS, "--session", tmp_path / "s", "--no-page", "--duration-s", 2),
+                tmp_path / "live.log")
+    try:
+        assert live.wait(60) == 0, (tmp_path / "live.log").read_text()[-2000:]
+        done = json.loads([ln for ln in live.lines if ln.startswith("{")][-1])
+        assert done["instants"] == 0 and done["track_points"] == 0 and done["trustworthy"] is False
+        report = json.loads((tmp_path / "s" / "out" / "live.json").read_text())
+        assert report["instants"] == 0 and report["error"] is None
+        assert [r["state"] for r in report["receivers"].values()] == ["waiting"] * 3
+        assert len(read_site(tmp_path / "s" / "capture" / "site.json").receivers) == 3
+    finally:
+        live.close()

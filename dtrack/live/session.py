@@ -175,9 +175,13 @@ class LiveSession:
                 r.recorder.close()
             if r.waterfall is not None:
                 r.waterfall.close()
-        self._write_site([r.id for r in with_data])
+        if with_data:
+            self._write_site([r.id for r in with_data])
+        # else no receiver sent a sample: the site.json of the start stays, and the
+        # outputs say that nothing was measured (a silent session is not an error)
         measurements = DopplerMeasurements.from_batches(self.batches)
-        write_dopplers(self.out_dir / "dopplers.csv", measurements)
+        if len(measurements.t_s):
+            write_dopplers(self.out_dir / "dopplers.csv", measurements)
         pending, final = self.tracker.finish(self.out_dir, self.capture_dir)
         self._handle_tracker(pending)
         self.tracker.close()
