@@ -163,13 +163,15 @@ def test_session_replays_to_the_same_track(capture, tmp_path, listen, publish, l
         assert done["error"] is None and done["track_points"] > 20
         out = tmp_path / "s" / "out"
         summary = json.loads((out / "summary.json").read_text())
-        # a few seconds of test capture: trusted, or untrusted only for being short
         assert done["trustworthy"] is summary["trustworthy"]
-        assert summary["trustworthy"] or all("too short a capture" in w for w in summary["why"]), summary["why"]
         rep = tmp_path / "rep"
         proc = subprocess.run(dtrack("track", tmp_path / "s" / "capture", "--out", rep, "--no-progress",
                                      "--no-plots"), capture_output=True, text=True, timeout=300)
         assert proc.returncode == 0, proc.stderr
+        # the verdict on the recorded seconds is the replay's, reasons and all (how many
+        # seconds the session caught depends on when it joined, so the verdict itself may vary)
+        replayed = json.loads((rep / "summary.json").read_text())
+        assert (summary["trustworthy"], summary["why"]) == (replayed["trustworthy"], replayed["why"])
         for name in ("track_online.csv", "track.csv"):
             a, b = read_track(out / name), read_track(rep / name)
             assert len(a.t_s) == len(b.t_s) and np.abs(a.position_m - b.position_m).max() < 0.01
