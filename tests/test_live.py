@@ -8,6 +8,7 @@ import json
 import signal
 import struct
 import subprocess
+import time
 
 import numpy as np
 import pytest
@@ -245,3 +246,37 @@ def test_a_session_no_radio_ever_sends_to_ends_cleanly(capture, tmp_path):
         assert len(read_site(tmp_path / "s" / "capture" / "site.json").receivers) == 3
     finally:
         live.close()
+
+
+def test_a_late_listener_is_placed_by_the_tag_at_any_speed(tmp_path):
+    """A PULL that connects after the first messages (dropped by PUSH) still gets an
+    ``rx_time``: its first message's tag is the capture's time of that item,
+    ``epoch + start_s + offset / fs``, at half speed too (placing by arrival would be
+    off by the time missed)."""
+    import zmq
+    from dtrack.live.publisher import CapturePublisher
+    cap = tmp_path / "cap"
+    write_iq_capture(cap, Scenario("V", "paper", seed=3, speed_mps=2.5),
+                     IqSimConfig(sample_rate_hz=FS, duration_s=2.0, mover="none"))
+    recs = read_capture(cap).recordings
+    base = free_port_block(3)
+    pub = CapturePublisher(cap, f"zmq-push://127.0.0.1:{base}?tags=1", speed=0.5).start()
+    ctx = zmq.Context()
+    try:
+        time.sleep(0.4)                       # about 0.15 s of capture went out to nobody
+        for i, rec in enumerate(recs):
+            sock = ctx.socket(zmq.PULL)
+            sock.setsockopt(zmq.LINGER, 0)
+            sock.connect(f"tcp://127.0.0.1:{base + i}")
+            assert sock.poll(3000), rec.receiver_id
+            offset, tags, _ = parse_tag_header(sock.recv())
+            sock.close()
+            item = offset // 2                # interleaved: two items per sample
+            assert item > 0                   # joined late
+            (tag,) = [t for t in tags if t.key == "rx_time"]
+            assert tag.offset == offset
+            want_ns = (pub.epoch + rec.start_s + item / rec.sample_rate_hz) * 1e9
+            assert abs(rx_time_ns(tag.value) - want_ns) < 1e3
+    finally:
+        pub.stop()
+        ctx.term()

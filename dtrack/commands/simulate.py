@@ -10,6 +10,7 @@ same scenes as ``--level detections``), else the drone of ``--flight`` and
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 from dtrack.cli import ArgumentParser
@@ -97,6 +98,11 @@ def _publish(args, capture):
     receivers = args.publish_receivers.split(",") if args.publish_receivers else None
     pub = CapturePublisher(capture, args.publish, args.publish_layout, receivers, epoch, args.publish_speed,
                            args.publish_chunk_s, args.publish_loop)
+    if args.publish_speed != 1 and not pub.tags:
+        print(f"note: untagged streams are placed by their arrival; at --publish-speed {args.publish_speed:g} "
+              "a listener that joins after the first sample places each receiver off by "
+              f"{1 / args.publish_speed - 1:+g} x the seconds it missed (ZMQ with ?tags=1 carries rx_time)",
+              file=sys.stderr, flush=True)
     with stop_on_signals() as stop:
         try:
             pub.start()

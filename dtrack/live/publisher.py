@@ -7,7 +7,7 @@ samples the way GNU Radio's sinks do:
 - ``zmq-pub`` / ``zmq-push``: binds a ZMQ PUB / PUSH socket and sends one
   message per ``chunk_s`` of samples (raw items; with ``tags`` GNU Radio's
   tag header, :mod:`dtrack.live.grtags`, with the item offset and an
-  ``rx_time`` tag on the first message of the stream);
+  ``rx_time`` tag on every message);
 - ``tcp``: listens as GNU Radio's TCP Server Sink does and writes raw items
   to every connected client.
 
@@ -21,7 +21,12 @@ the capture's first sample is sent once the wall clock passes
 ``epoch + start_s + (n + chunk) / fs`` (times ``1 / speed``).  A publisher
 started after the epoch begins where the wall clock is, as a radio that was
 switched on late; so killing and restarting one receiver's publisher with the
-same ``--epoch-utc`` is a receiver that went away and came back.  ZMQ PUB drops
+same ``--epoch-utc`` is a receiver that went away and came back.  Without an
+epoch the capture's first sample goes out :data:`START_LEAD_S` after
+:meth:`CapturePublisher.start` and every receiver from its first sample: a
+thread that began a few milliseconds late would otherwise skip a chunk, and
+an untagged stream, placed by its arrival, would start that much off the
+others.  ZMQ PUB drops
 what no subscriber takes (as GNU Radio's does); PUSH and TCP drop a message
 that cannot be sent at once (counted), so the pace never slips.
 """
@@ -44,6 +49,10 @@ from dtrack.live.sources import parse_stream
 SCHEMES = ("zmq-pub", "zmq-push", "tcp")
 #: The live side's scheme that listens to each publisher scheme.
 LISTEN = {"zmq-pub": "zmq-sub", "zmq-push": "zmq-pull", "tcp": "tcp"}
+
+#: Seconds from :meth:`CapturePublisher.start` to the first sample's due time
+#: when no epoch is given (the sender threads are all waiting by then).
+START_LEAD_S = 0.1
 
 _TYPES = {"cf32_le": ("<f4", None), "ci16_le": ("<i2", 32767), "ci8": ("i1", 127)}
 
@@ -163,7 +172,9 @@ class CapturePublisher:
     receivers : list of str, optional
         Only these receivers (their ports stay those of their site index).
     epoch_unix : float, optional
-        Wall-clock time of the capture's first sample (default: now).
+        Wall-clock time of the capture's first sample (default:
+        ``START_LEAD_S`` after :meth:`start`, every receiver from its first
+        sample).
     speed : float
         Pace multiplier (1: real time).
     chunk_s : float
@@ -185,7 +196,8 @@ class CapturePublisher:
         self.urls = publish_urls(base_url, len(ids), layout)
         self.tags = parse_stream(self.urls[0][0], "--publish", SCHEMES).tags
         self.selected = [i for i, rid in enumerate(ids) if not receivers or rid in receivers]
-        self.epoch = time.time() if epoch_unix is None else float(epoch_unix)
+        self.epoch_given = epoch_unix is not None
+        self.epoch = float(epoch_unix) if self.epoch_given else None
         self.speed = float(speed)
         self.chunk_s = float(chunk_s)
         self.loop = loop
@@ -204,6 +216,8 @@ class CapturePublisher:
         return utc_string(int(round((self.epoch + self.capture.recordings[i].start_s) * 1e9)))
 
     def start(self):
+        if not self.epoch_given:
+            self.epoch = time.time() + START_LEAD_S
         for i in self.selected:
             self.senders[i] = [_Sender(u, self.tags) for u in self.urls[i]]
         for i in self.selected:
@@ -233,9 +247,8 @@ class CapturePublisher:
         start_ns = int(round((self.epoch + rec.start_s) * 1e9))
         t_first = self.epoch + rec.start_s / self.speed
         lap = 0
-        # a late start begins where the wall clock is
-        n = max(0, int((time.time() - t_first) * self.speed * fs) // chunk * chunk)
-        first = True
+        # a late start after a given epoch begins where the wall clock is
+        n = max(0, int((time.time() - t_first) * self.speed * fs) // chunk * chunk) if self.epoch_given else 0
         while not self._stop.is_set():
             if n >= rec.n_samples:
                 if not self.loop:
@@ -249,11 +262,12 @@ class CapturePublisher:
             if wait > 0 and self._stop.wait(wait):
                 return
             ref, surv = rec.read(n, count)
-            tags = ()
-            if first:
-                ns = start_ns + int(round(item / fs * 1e9))
-                tags = (Tag(item * (2 if len(senders) == 1 else 1),
-                            "rx_time", (ns // 1_000_000_000, (ns % 1_000_000_000) / 1e9)),)
+            # every message carries its first item's rx_time: a listener that joins late
+            # (ZMQ connects after the first messages, which PUSH and PUB then drop) is placed
+            # by the tag, not by its arrival, which at a speed other than 1 is off the capture
+            ns = start_ns + int(round(item / fs * 1e9))
+            tags = (Tag(item * (2 if len(senders) == 1 else 1),
+                        "rx_time", (ns // 1_000_000_000, (ns % 1_000_000_000) / 1e9)),)
             if len(senders) == 1:
                 both = np.empty((count, 2), np.complex64)
                 both[:, 0], both[:, 1] = ref, surv
@@ -261,7 +275,6 @@ class CapturePublisher:
             else:
                 for s, x in zip(senders, (ref, surv)):
                     s.send(encode(x, rec.datatype).tobytes(), item, tags)
-            first = False
             for s in senders:
                 s.stats.samples += count
             n += count
