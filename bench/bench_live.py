@@ -20,6 +20,11 @@ Chromium also shows the page).  Prints
   reaching the page, p50 / p99 over the run (target p99 <= 0.3 s), and the
   same measured inside the server (emission) as the baseline the page's
   figure is compared with.
+
+A session that stops measuring (the live process exits, reports an error,
+or its capture seconds stop advancing for ``--stall-s`` while the publisher
+runs, e.g. on a full disk) ends the run early: the figures so far are
+printed with the reason, and the exit status is 1.
 """
 
 from __future__ import annotations
@@ -105,6 +110,8 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench_live")
     ap.add_argument("--reuse", action="store_true", help="reuse the simulated capture in --out")
     ap.add_argument("--browser", action="store_true", help="also show the page in headless Chromium")
+    ap.add_argument("--stall-s", type=float, default=30.0,
+                    help="capture seconds not advancing this long ends the run as stopped (default 30)")
     args = ap.parse_args(argv)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
@@ -134,16 +141,34 @@ def main(argv=None):
         page = browser.__enter__()
     rss, states = [], []
     t0 = time.monotonic()
+    stopped = None
+    progress = (None, t0)                       # (capture seconds, when they last advanced)
     try:
         while time.monotonic() - t0 < args.minutes * 60:
             time.sleep(5)
+            if live.poll() is not None:
+                stopped = f"dtrack live exited with status {live.returncode}"
+                break
             total, own = _rss_mb(live.pid)
-            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
-            conn.request("GET", "/state.json")
-            st = json.loads(conn.getresponse().read())
+            try:
+                conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+                conn.request("GET", "/state.json")
+                st = json.loads(conn.getresponse().read())
+            except (OSError, http.client.HTTPException, ValueError) as e:
+                stopped = f"the page's /state.json did not answer ({e})"
+                break
             states.append(st)
             rss.append((time.monotonic() - t0, total, own))
             s = st["status"]
+            now = time.monotonic()
+            if s.get("error"):
+                stopped = f"the session reports an error: {s['error']}"
+            elif s.get("capture_s") != progress[0]:
+                progress = (s.get("capture_s"), now)
+            elif now - progress[1] > args.stall_s + (60 if progress[0] is None else 0):   # imports, joins
+                stopped = f"capture seconds stuck at {progress[0]} s for {now - progress[1]:.0f} s"
+            if stopped:
+                break
             print(f"[live] {rss[-1][0]:5.0f} s  rss {total:6.1f} MB (live {own:6.1f})  front end "
                   f"{(s.get('frontend_real_time') or 0):.2f}x real time  track points {s.get('track_points')}  "
                   f"dropped {[r.get('dropped_samples') for r in s.get('receivers', [])]}", flush=True)
@@ -161,7 +186,13 @@ def main(argv=None):
             live.wait(600)
         except subprocess.TimeoutExpired:
             live.kill()
-    report = json.loads((session / "out" / "live.json").read_text())
+    if stopped:
+        print(f"[live] the session stopped measuring after {time.monotonic() - t0:.0f} s: {stopped}", flush=True)
+    live_json = session / "out" / "live.json"
+    if not rss or not live_json.exists():
+        print(f"[live] no figures: {live_json} was not written" if rss else "[live] no figures", flush=True)
+        return 1
+    report = json.loads(live_json.read_text())
     ts = np.array([r[0] for r in rss])
     tot = np.array([r[1] for r in rss])
     after = tot[ts >= 60] if (ts >= 60).any() else tot[len(tot) // 2:]
@@ -172,7 +203,7 @@ def main(argv=None):
     drops = {k: v["dropped_samples"] for k, v in report["receivers"].items()}
     print(f"[live] {args.minutes:g} min, 3 receivers at 2.5 MS/s on loopback, page served "
           f"({reader.updates} updates read, {reader.updates / max(ts[-1], 1):.1f} per s)")
-    print(f"[live] front end real-time ratio = {rt:.2f} (target >= 2); input drops {drops}")
+    print(f"[live] front end real-time ratio = {rt or 0:.2f} (target >= 2); input drops {drops}")
     print(f"[live] RSS after the first minute {after[0]:.1f} MB -> {after[-1]:.1f} MB at the end: "
           f"growth {growth:+.1f} MB (target < 50 MB over 10 min)")
     if len(lat):
@@ -184,9 +215,9 @@ def main(argv=None):
         "latency_p50_s": float(np.percentile(lat, 50)) if len(lat) else None,
         "latency_p99_s": float(np.percentile(lat, 99)) if len(lat) else None,
         "server_latency_p99_s": float(np.percentile(srv, 99)) if len(srv) else None,
-        "load_average": os.getloadavg(),
+        "load_average": os.getloadavg(), "stopped": stopped,
         "points": reader.points}, indent=2))
-    return 0
+    return 1 if stopped else 0
 
 
 if __name__ == "__main__":
