@@ -252,3 +252,20 @@ def test_runs_on_a_window_equal_the_test_on_the_whole_axis():
                                 [dop[0] - half, dop[-1] + half]])
             for got, want in zip(_runs(dop, c, half), plain(dop, c, half)):
                 np.testing.assert_array_equal(got, want)
+
+
+def test_taper_response_is_the_linear_interpolation_of_its_table():
+    """The uniform-table arithmetic equals ``np.interp`` on the table (inside,
+    on the table's points, at and beyond its ends), and NaN stays NaN."""
+    from dtrack.frontend.caf import taper_window
+    from dtrack.frontend.detect import TaperResponse
+    rng = np.random.default_rng(3)
+    for name, n, block_s, span in (("hann", 1000, 5e-4, 32.0), ("rect", 240, 1e-3, 7.3)):
+        r = TaperResponse(taper_window(name, n), block_s, span)
+        nu = np.concatenate([rng.uniform(-1.2 * span, 1.2 * span, 20000), r.nu, r.nu[:-1] + r.step / 3,
+                             [r.nu[0], r.nu[-1], -1e12, 1e12]])
+        got = r(nu.reshape(4, -1) if len(nu) % 4 == 0 else nu)
+        assert got.shape == (nu.reshape(4, -1) if len(nu) % 4 == 0 else nu).shape
+        np.testing.assert_allclose(got.ravel(), np.interp(nu, r.nu, r.h), rtol=0, atol=1e-13 * np.abs(r.h).max())
+        assert np.isnan(r(np.array([np.nan]))).all()
+        assert np.ndim(r(0.25)) == 0
