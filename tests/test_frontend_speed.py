@@ -269,3 +269,34 @@ def test_taper_response_is_the_linear_interpolation_of_its_table():
         np.testing.assert_allclose(got.ravel(), np.interp(nu, r.nu, r.h), rtol=0, atol=1e-13 * np.abs(r.h).max())
         assert np.isnan(r(np.array([np.nan]))).all()
         assert np.ndim(r(0.25)) == 0
+
+
+def test_spectrogram_png_holds_the_pixels_savefig_writes(tmp_path):
+    """The directly written PNG (dtrack.plots.png) decodes, with any reader,
+    to the pixels matplotlib's own savefig writes for the same figure, and
+    records the figure's resolution."""
+    from PIL import Image
+
+    from dtrack.frontend.stream import Spectrogram
+    from dtrack.io.atomic import save_figure
+    from dtrack.plots.png import png_bytes
+    from dtrack.plots.spectrogram import SpectrogramFigure
+    rng = np.random.default_rng(1)
+    t, f = 0.25 + 0.05 * np.arange(120), np.linspace(-150, 150, 301)
+    power = rng.exponential(5, (120, 301)).astype(np.float32)
+    power[40:45] = np.nan                                    # a gap of the recording: no map there
+    fig = SpectrogramFigure()
+    fig.draw(tmp_path / "direct.png", Spectrogram(t, f, power), (t[::3], 20 - t[::3]), (t, 20 - t), "a",
+             (t, 20.5 - t))
+    save_figure(fig.fig, tmp_path / "savefig.png")
+    with Image.open(tmp_path / "direct.png") as a, Image.open(tmp_path / "savefig.png") as b:
+        assert a.mode == b.mode == "RGBA" and a.size == b.size == (990, 550)
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+        assert tuple(round(v) for v in a.info["dpi"]) == (110, 110)
+    # an odd image, byte for byte back through Pillow
+    img = rng.integers(0, 256, (7, 5, 4), dtype=np.uint8)
+    (tmp_path / "odd.png").write_bytes(png_bytes(img))
+    with Image.open(tmp_path / "odd.png") as c:
+        assert np.array_equal(np.asarray(c), img)
+    with pytest.raises(ValueError):
+        png_bytes(img[..., :3])

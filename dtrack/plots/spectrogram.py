@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from dtrack.io.atomic import save_figure
+from dtrack.plots.png import save_canvas_png
 
 
 class SpectrogramFigure:
@@ -17,7 +17,8 @@ class SpectrogramFigure:
     the figures cost less than the processing).  A bare ``Figure`` on the
     Agg canvas: no pyplot (its import and figure manager cost as much
     again); fixed margins instead of ``tight_layout`` (which draws the whole
-    figure once more to measure it); fast PNG compression.
+    figure once more to measure it); the canvas's pixels written as PNG
+    directly (:mod:`dtrack.plots.png`: no per-row filter search).
     """
 
     def __init__(self, one_off: bool = False):
@@ -83,7 +84,7 @@ class SpectrogramFigure:
             shown = shown[:1] + [line for line in ax.lines if line.get_label().startswith(("target", "no mover"))] \
                 + shown[1:]
         ax.legend(handles=shown, loc="upper right", fontsize=8, framealpha=0.6)
-        save_figure(self.fig, path_png, pil_kwargs={"compress_level": 1})
+        save_canvas_png(self.fig, path_png)
 
 
 def plot_spectrogram(path_png, spectrogram, detections, smoothed, receiver_id, truth_doppler=None,
