@@ -300,3 +300,23 @@ def test_spectrogram_png_holds_the_pixels_savefig_writes(tmp_path):
         assert np.array_equal(np.asarray(c), img)
     with pytest.raises(ValueError):
         png_bytes(img[..., :3])
+
+
+@pytest.mark.parametrize("n_taps", [1, 2, 10])
+def test_lag_products_are_their_defining_sums(n_taps):
+    """``block_lag_products_ext`` (the strided view on ext's buffer, BLAS dot
+    products) against the sums of the module's formula, term by term."""
+    from dtrack.frontend.cancel import block_lag_products_ext
+    rng = np.random.default_rng(n_taps)
+    K, L, nb = n_taps, 25, 12
+    ext = (rng.standard_normal(K - 1 + nb * L) + 1j * rng.standard_normal(K - 1 + nb * L)).astype(np.complex64)
+    s = (rng.standard_normal(nb * L) + 1j * rng.standard_normal(nb * L)).astype(np.complex64)
+    q, x = block_lag_products_ext(ext, s, K, L)
+    e, sd = ext.astype(np.complex128), s.astype(np.complex128)
+    n = np.arange(nb * L)
+    for d in range(K):
+        rd = e[K - 1 - d + n]                                        # r(n - d)
+        np.testing.assert_allclose(q[:, d], (rd * np.conj(e[K - 1 + n])).reshape(nb, L).sum(1), rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(x[:, d], (sd * np.conj(rd)).reshape(nb, L).sum(1), rtol=1e-5, atol=1e-4)
+    with pytest.raises(ValueError):
+        block_lag_products_ext(np.repeat(ext, 2)[::2], s, K, L)     # not contiguous

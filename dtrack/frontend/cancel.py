@@ -200,7 +200,12 @@ def block_lag_products_ext(ext, surveillance, n_taps, block_len):
     # (no copy): np.vecdot then makes one pass over the samples per lag with
     # a fused multiply-accumulate (BLAS dotc per block), instead of a product
     # array and a separate block sum; 3-4x faster than the two-pass form.
-    lags = np.lib.stride_tricks.as_strided(r, shape=(nb, K, L), strides=(L * it, -it, it), writeable=False)
+    # (The view built by ndarray on ext's buffer, which checks its bounds:
+    # 5 us against 17 for as_strided, per piece.)
+    if not ext.flags.c_contiguous:
+        raise ValueError("ext must be contiguous")
+    lags = np.ndarray((nb, K, L), ext.dtype, buffer=ext, offset=(K - 1) * it, strides=(L * it, -it, it))
+    lags.flags.writeable = False
     q = np.vecdot(r.reshape(nb, 1, L), lags)                     # sum conj(r(n)) r(n-d)
     x = np.vecdot(lags, surveillance.reshape(nb, 1, L))          # sum conj(r(n-d)) s(n)
     return q.astype(np.complex128), x.astype(np.complex128)
