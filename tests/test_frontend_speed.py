@@ -320,3 +320,23 @@ def test_lag_products_are_their_defining_sums(n_taps):
         np.testing.assert_allclose(x[:, d], (sd * np.conj(rd)).reshape(nb, L).sum(1), rtol=1e-5, atol=1e-4)
     with pytest.raises(ValueError):
         block_lag_products_ext(np.repeat(ext, 2)[::2], s, K, L)     # not contiguous
+
+
+@pytest.mark.parametrize("mode", ["ca", "so"])
+def test_circular_cfar_noise_is_the_training_cells_mean(mode):
+    """The running-sum CFAR (in place, rows at once) against the training
+    cells of each cell summed one by one (circular indices)."""
+    from dtrack.frontend.detect import ca_cfar
+    rng = np.random.default_rng(5)
+    n, C, G = 97, 6, 2
+    p = rng.exponential(1.0, (3, n))
+    detected, noise = ca_cfar(p, 4.0, C, G, mode=mode)
+    for w in range(3):
+        for i in range(n):
+            left = p[w, [(i - G - k) % n for k in range(1, C + 1)]].sum()
+            right = p[w, [(i + G + k) % n for k in range(1, C + 1)]].sum()
+            want = (left + right) / (2 * C) if mode == "ca" else min(left, right) / C
+            assert noise[w, i] == pytest.approx(want, rel=1e-12)
+            assert detected[w, i] == (p[w, i] > 4.0 * noise[w, i])
+    one = ca_cfar(p[1], 4.0, C, G, mode=mode)
+    assert np.array_equal(one[0], detected[1]) and np.array_equal(one[1], noise[1])

@@ -59,11 +59,19 @@ def ca_cfar(power, gamma, half_length, guard=0, circular=True, mode="ca"):
     C, G = int(half_length), int(guard)
     if circular:
         ext = np.concatenate([p[..., n - C - G:], p, p[..., :C + G]], axis=-1)
-        cs = np.concatenate([np.zeros(p.shape[:-1] + (1,)), np.cumsum(ext, axis=-1)], axis=-1)
+        # the running sum with a leading zero, written in place (no second
+        # concatenation; the passes over a batch's rows, not the arithmetic,
+        # are what the CFAR costs)
+        cs = np.empty(p.shape[:-1] + (ext.shape[-1] + 1,))
+        cs[..., 0] = 0.0
+        np.cumsum(ext, axis=-1, out=cs[..., 1:])
         # cell i sits at ext index i + C + G; slices instead of index arrays
-        left = cs[..., C:C + n] - cs[..., 0:n]
-        right = cs[..., 2 * C + 2 * G + 1:2 * C + 2 * G + 1 + n] - cs[..., C + 2 * G + 1:C + 2 * G + 1 + n]
-        noise = (left + right) / (2 * C) if mode == "ca" else np.minimum(left, right) / C
+        left = np.subtract(cs[..., C:C + n], cs[..., 0:n])
+        right = np.subtract(cs[..., 2 * C + 2 * G + 1:2 * C + 2 * G + 1 + n], cs[..., C + 2 * G + 1:C + 2 * G + 1 + n])
+        if mode == "ca":
+            noise = np.divide(np.add(left, right, out=left), 2 * C, out=left)
+        else:
+            noise = np.divide(np.minimum(left, right, out=left), C, out=left)
     else:
         if p.ndim != 1:
             raise ValueError("ca_cfar: several rows only with circular=True")
