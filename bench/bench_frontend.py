@@ -144,8 +144,11 @@ def kernel_limits(n=1_000_000, repeats=7):
 
 def stage_profile(capture_dir, config):
     """CPU seconds per hop and receiver of each stage (in-process, thread
-    time around each call; one receiver after the other), and the whole."""
+    time around each call; one receiver after the other), and the whole.
+    The ``detect:`` entries are parts of ``CFAR + peaks`` (the taper
+    interpolation is also inside the two fits)."""
     import collections
+    import dtrack.frontend.detect as D
     import dtrack.frontend.stream as S
     from dtrack.io.capture import Recording
     acc, cnt = collections.defaultdict(float), collections.defaultdict(int)
@@ -169,8 +172,12 @@ def stage_profile(capture_dir, config):
                                (S, "edge_corrections", "edge terms"), (S.ReceiverFrontend, "_caf_batch",
                                                                      "solve + z + FFT"),
                                (*detect, "CFAR + peaks"), (S.DopplerTracker, "step", "tracker"),
-                               (S, "_smooth_receiver", "smoother"), (S.ReceiverFrontend, "process", "per hop, all")):
-        wrap(owner, name, label)
+                               (S, "_smooth_receiver", "smoother"), (S.ReceiverFrontend, "process", "per hop, all"),
+                               (D, "ca_cfar", "detect: CFAR"), (D, "split_two_echoes", "detect: two-echo split"),
+                               (D, "refine_near_zero", "detect: near-zero fit"),
+                               (D.TaperResponse, "__call__", "detect: taper interpolation")):
+        if hasattr(owner, name):
+            wrap(owner, name, label)
     try:
         t0 = time.thread_time()
         S.process_capture(capture_dir, dataclasses.replace(config, workers=1))
