@@ -25,7 +25,11 @@ Usage: ``python bench/bench_frontend.py --flights V,L,U --seeds 1``
 
 CPU time (``frontend_cpu_s``) includes the worker processes, so
 ``realtime_x_per_cpu_second`` says what one core would do, whatever else
-loads the machine.
+loads the machine.  ``realtime_x_bound_free_cores`` (and
+``whole_this_realtime_x_bound_free_cores``) is the capture's duration over
+its CPU time shared perfectly by every core of the machine: an upper bound
+of what free cores could give (no serial part, no waiting), for the
+targets while the machine is never free; a target it misses is missed.
 """
 
 from __future__ import annotations
@@ -470,6 +474,7 @@ def main(argv=None):
                    "frontend_s": round(fe_s, 2), "frontend_cpu_s": round(fe_cpu, 2),
                    "load_avg_1min": round(os.getloadavg()[0], 2), "realtime_x": round(fast_rt, 2),
                    "realtime_x_per_cpu_second": round(info["duration_s"] / fe_cpu, 2),
+                   "realtime_x_bound_free_cores": round(info["duration_s"] * (os.cpu_count() or 1) / fe_cpu, 2),
                    "rows": len(result.measurements), "baseline_realtime_x": round(base_rt, 3), "speedup_vs_baseline": round(fast_rt / base_rt, 1)}
             if args.compare_tree is not None:
                 other = time_other_tree(args.compare_tree, cap, args.workers)
@@ -493,6 +498,8 @@ def main(argv=None):
                     row[f"whole_{name}_cpu_s"] = round(v["cpu_s"], 2)
                     row[f"whole_{name}_frontend_s"] = round(v["frontend_s"], 2)
                     row[f"whole_{name}_realtime_x"] = round(info["duration_s"] / v["wall_s"], 2)
+                    row[f"whole_{name}_realtime_x_bound_free_cores"] = round(
+                        info["duration_s"] * (os.cpu_count() or 1) / v["cpu_s"], 2)
                 if "other" in got:
                     row["whole_speedup_vs_other_tree"] = round(got["other"]["wall_s"] / got["this"]["wall_s"], 2)
                 row["whole_this_imports_cpu_s"] = import_cpu_s(ROOT)
