@@ -59,7 +59,7 @@ def png_bytes(rgba, dpi: float | None = None, level: int = 1) -> bytes:
 def save_canvas_png(fig, path, protected=()):
     """Draw ``fig`` on its Agg canvas and write its pixels to ``path`` as PNG, atomically.
 
-    The same pixels as ``fig.savefig(path, format="png")`` for a figure
+    The same pixels as matplotlib's own PNG output (``savefig``) for a figure
     without transparency (tested for the spectrograms); returns ``path``.
     """
     canvas = fig.canvas
