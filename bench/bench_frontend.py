@@ -25,7 +25,11 @@ Usage: ``python bench/bench_frontend.py --flights V,L,U --seeds 1``
 
 CPU time (``frontend_cpu_s``) includes the worker processes, so
 ``realtime_x_per_cpu_second`` says what one core would do, whatever else
-loads the machine.
+loads the machine.  ``realtime_x_bound_free_cores`` (and
+``whole_this_realtime_x_bound_free_cores``) is the capture's duration over
+its CPU time shared perfectly by every core of the machine: an upper bound
+of what free cores could give (no serial part, no waiting), for the
+targets while the machine is never free; a target it misses is missed.
 """
 
 from __future__ import annotations
@@ -144,8 +148,11 @@ def kernel_limits(n=1_000_000, repeats=7):
 
 def stage_profile(capture_dir, config):
     """CPU seconds per hop and receiver of each stage (in-process, thread
-    time around each call; one receiver after the other), and the whole."""
+    time around each call; one receiver after the other), and the whole.
+    The ``detect:`` entries are parts of ``CFAR + peaks`` (the taper
+    interpolation is also inside the two fits)."""
     import collections
+    import dtrack.frontend.detect as D
     import dtrack.frontend.stream as S
     from dtrack.io.capture import Recording
     acc, cnt = collections.defaultdict(float), collections.defaultdict(int)
@@ -169,8 +176,12 @@ def stage_profile(capture_dir, config):
                                (S, "edge_corrections", "edge terms"), (S.ReceiverFrontend, "_caf_batch",
                                                                      "solve + z + FFT"),
                                (*detect, "CFAR + peaks"), (S.DopplerTracker, "step", "tracker"),
-                               (S, "_smooth_receiver", "smoother"), (S.ReceiverFrontend, "process", "per hop, all")):
-        wrap(owner, name, label)
+                               (S, "_smooth_receiver", "smoother"), (S.ReceiverFrontend, "process", "per hop, all"),
+                               (D, "ca_cfar", "detect: CFAR"), (D, "split_two_echoes", "detect: two-echo split"),
+                               (D, "refine_near_zero", "detect: near-zero fit"),
+                               (D.TaperResponse, "__call__", "detect: taper interpolation")):
+        if hasattr(owner, name):
+            wrap(owner, name, label)
     try:
         t0 = time.thread_time()
         S.process_capture(capture_dir, dataclasses.replace(config, workers=1))
@@ -463,6 +474,7 @@ def main(argv=None):
                    "frontend_s": round(fe_s, 2), "frontend_cpu_s": round(fe_cpu, 2),
                    "load_avg_1min": round(os.getloadavg()[0], 2), "realtime_x": round(fast_rt, 2),
                    "realtime_x_per_cpu_second": round(info["duration_s"] / fe_cpu, 2),
+                   "realtime_x_bound_free_cores": round(info["duration_s"] * (os.cpu_count() or 1) / fe_cpu, 2),
                    "rows": len(result.measurements), "baseline_realtime_x": round(base_rt, 3), "speedup_vs_baseline": round(fast_rt / base_rt, 1)}
             if args.compare_tree is not None:
                 other = time_other_tree(args.compare_tree, cap, args.workers)
@@ -486,6 +498,8 @@ def main(argv=None):
                     row[f"whole_{name}_cpu_s"] = round(v["cpu_s"], 2)
                     row[f"whole_{name}_frontend_s"] = round(v["frontend_s"], 2)
                     row[f"whole_{name}_realtime_x"] = round(info["duration_s"] / v["wall_s"], 2)
+                    row[f"whole_{name}_realtime_x_bound_free_cores"] = round(
+                        info["duration_s"] * (os.cpu_count() or 1) / v["cpu_s"], 2)
                 if "other" in got:
                     row["whole_speedup_vs_other_tree"] = round(got["other"]["wall_s"] / got["this"]["wall_s"], 2)
                 row["whole_this_imports_cpu_s"] = import_cpu_s(ROOT)

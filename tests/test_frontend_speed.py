@@ -252,3 +252,91 @@ def test_runs_on_a_window_equal_the_test_on_the_whole_axis():
                                 [dop[0] - half, dop[-1] + half]])
             for got, want in zip(_runs(dop, c, half), plain(dop, c, half)):
                 np.testing.assert_array_equal(got, want)
+
+
+def test_taper_response_is_the_linear_interpolation_of_its_table():
+    """The uniform-table arithmetic equals ``np.interp`` on the table (inside,
+    on the table's points, at and beyond its ends), and NaN stays NaN."""
+    from dtrack.frontend.caf import taper_window
+    from dtrack.frontend.detect import TaperResponse
+    rng = np.random.default_rng(3)
+    for name, n, block_s, span in (("hann", 1000, 5e-4, 32.0), ("rect", 240, 1e-3, 7.3)):
+        r = TaperResponse(taper_window(name, n), block_s, span)
+        nu = np.concatenate([rng.uniform(-1.2 * span, 1.2 * span, 20000), r.nu, r.nu[:-1] + r.step / 3,
+                             [r.nu[0], r.nu[-1], -1e12, 1e12]])
+        got = r(nu.reshape(4, -1) if len(nu) % 4 == 0 else nu)
+        assert got.shape == (nu.reshape(4, -1) if len(nu) % 4 == 0 else nu).shape
+        np.testing.assert_allclose(got.ravel(), np.interp(nu, r.nu, r.h), rtol=0, atol=1e-13 * np.abs(r.h).max())
+        assert np.isnan(r(np.array([np.nan]))).all()
+        assert np.ndim(r(0.25)) == 0
+
+
+def test_spectrogram_png_holds_the_pixels_savefig_writes(tmp_path):
+    """The directly written PNG (dtrack.plots.png) decodes, with any reader,
+    to the pixels matplotlib's own savefig writes for the same figure, and
+    records the figure's resolution."""
+    from PIL import Image
+
+    from dtrack.frontend.stream import Spectrogram
+    from dtrack.io.atomic import save_figure
+    from dtrack.plots.png import png_bytes
+    from dtrack.plots.spectrogram import SpectrogramFigure
+    rng = np.random.default_rng(1)
+    t, f = 0.25 + 0.05 * np.arange(120), np.linspace(-150, 150, 301)
+    power = rng.exponential(5, (120, 301)).astype(np.float32)
+    power[40:45] = np.nan                                    # a gap of the recording: no map there
+    fig = SpectrogramFigure()
+    fig.draw(tmp_path / "direct.png", Spectrogram(t, f, power), (t[::3], 20 - t[::3]), (t, 20 - t), "a",
+             (t, 20.5 - t))
+    save_figure(fig.fig, tmp_path / "savefig.png")
+    with Image.open(tmp_path / "direct.png") as a, Image.open(tmp_path / "savefig.png") as b:
+        assert a.mode == b.mode == "RGBA" and a.size == b.size == (990, 550)
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+        assert tuple(round(v) for v in a.info["dpi"]) == (110, 110)
+    # an odd image, byte for byte back through Pillow
+    img = rng.integers(0, 256, (7, 5, 4), dtype=np.uint8)
+    (tmp_path / "odd.png").write_bytes(png_bytes(img))
+    with Image.open(tmp_path / "odd.png") as c:
+        assert np.array_equal(np.asarray(c), img)
+    with pytest.raises(ValueError):
+        png_bytes(img[..., :3])
+
+
+@pytest.mark.parametrize("n_taps", [1, 2, 10])
+def test_lag_products_are_their_defining_sums(n_taps):
+    """``block_lag_products_ext`` (the strided view on ext's buffer, BLAS dot
+    products) against the sums of the module's formula, term by term."""
+    from dtrack.frontend.cancel import block_lag_products_ext
+    rng = np.random.default_rng(n_taps)
+    K, L, nb = n_taps, 25, 12
+    ext = (rng.standard_normal(K - 1 + nb * L) + 1j * rng.standard_normal(K - 1 + nb * L)).astype(np.complex64)
+    s = (rng.standard_normal(nb * L) + 1j * rng.standard_normal(nb * L)).astype(np.complex64)
+    q, x = block_lag_products_ext(ext, s, K, L)
+    e, sd = ext.astype(np.complex128), s.astype(np.complex128)
+    n = np.arange(nb * L)
+    for d in range(K):
+        rd = e[K - 1 - d + n]                                        # r(n - d)
+        np.testing.assert_allclose(q[:, d], (rd * np.conj(e[K - 1 + n])).reshape(nb, L).sum(1), rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(x[:, d], (sd * np.conj(rd)).reshape(nb, L).sum(1), rtol=1e-5, atol=1e-4)
+    with pytest.raises(ValueError):
+        block_lag_products_ext(np.repeat(ext, 2)[::2], s, K, L)     # not contiguous
+
+
+@pytest.mark.parametrize("mode", ["ca", "so"])
+def test_circular_cfar_noise_is_the_training_cells_mean(mode):
+    """The running-sum CFAR (in place, rows at once) against the training
+    cells of each cell summed one by one (circular indices)."""
+    from dtrack.frontend.detect import ca_cfar
+    rng = np.random.default_rng(5)
+    n, C, G = 97, 6, 2
+    p = rng.exponential(1.0, (3, n))
+    detected, noise = ca_cfar(p, 4.0, C, G, mode=mode)
+    for w in range(3):
+        for i in range(n):
+            left = p[w, [(i - G - k) % n for k in range(1, C + 1)]].sum()
+            right = p[w, [(i + G + k) % n for k in range(1, C + 1)]].sum()
+            want = (left + right) / (2 * C) if mode == "ca" else min(left, right) / C
+            assert noise[w, i] == pytest.approx(want, rel=1e-12)
+            assert detected[w, i] == (p[w, i] > 4.0 * noise[w, i])
+    one = ca_cfar(p[1], 4.0, C, G, mode=mode)
+    assert np.array_equal(one[0], detected[1]) and np.array_equal(one[1], noise[1])
