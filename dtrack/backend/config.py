@@ -157,6 +157,19 @@ class BackendConfig:
                                      "them: the factor is the long-run variance (batch means), not the mean "
                                      "square; at least twice window_s, so the windows' overlap stays inside a "
                                      "block (dtrack.backend.integrity).", unit="s", gt=0)
+    consistency_check_s: float = param(2.0, "Online integrity: this often, the last consistency_window_s of "
+                                       "Dopplers are re-solved from scratch (Levenberg-Marquardt, re-linearised "
+                                       "everywhere, data up to the instant only) and the emitted covariance is "
+                                       "widened until it holds that solve's covariance and its distance from the "
+                                       "fixed-lag smoother's estimate (the smoother's frozen linearisation "
+                                       "understates it); the estimates are unchanged; 0 disables "
+                                       "(dtrack.backend.online).", unit="s", ge=0)
+    consistency_window_s: float = param(10.0, "Online integrity: seconds of Dopplers each consistency re-solve "
+                                        "covers (a weak seed prior on its first state, so its covariance is "
+                                        "never smaller than the whole history's would be).", unit="s", gt=0)
+    consistency_units: int = param(400, "Online integrity: work budget per step of the consistency re-solves, "
+                                   "beside background_units (work units, dtrack.backend.slices).",
+                                   unit="units", ge=1)
     switch_margin: float = param(0.25, "Online: a start-up hypothesis replaces the active one only when its "
                                  "cost is lower by more than this, so near-ties do not flip-flop "
                                  "(docs/backend.md has the runs that set it).", unit=_COST, ge=0)

@@ -195,6 +195,54 @@ def mixture_covariance(p_m, cov_m2, means_m, covs_m2, weights) -> np.ndarray:
             + np.einsum("k,kij->ij", w[1:], cs + dev[:, :, None] * dev[:, None, :]))
 
 
+def consistency_widening(cov_m2, reference_cov_m2, separation_m) -> np.ndarray:
+    r"""What a covariance ``C`` must gain to hold a reference solution's
+    covariance ``C_r`` and its separation ``delta`` (both at once).
+
+    .. math::
+
+        W = \left[C_r + \delta \delta^T - C\right]_+ ,
+
+    the positive part (negative eigenvalues set to 0) of the difference, so
+    that ``C + W`` is at least ``C`` and at least ``C_r + delta delta^T``
+    (positive semi-definite differences): in every direction its variance
+    holds the reference's plus the squared separation along it (the
+    solution separation of RAIM, with the reference as the fault-free
+    solution), and it grows only in the directions that need it.  The online
+    tracker compares its fixed-lag smoother with a re-linearised re-solve of
+    the same data (:meth:`dtrack.backend.online.OnlineTracker._check_consistency`).
+
+    Parameters
+    ----------
+    cov_m2 : array_like, shape (d, d)
+        The covariance to widen, m^2.
+    reference_cov_m2 : array_like, shape (d, d)
+        The reference solution's covariance, m^2.
+    separation_m : array_like, shape (d,)
+        Reference estimate minus this one's, m.
+
+    Returns
+    -------
+    ndarray, shape (d, d)
+        ``W``, m^2 (symmetric positive semi-definite; NaN where an input is not finite).
+
+    Examples
+    --------
+    A reference twice as wide along x, 3 m away along y:
+
+    >>> consistency_widening(np.eye(2), np.diag([2.0, 1.0]), np.array([0.0, 3.0])).round(12)
+    array([[1., 0.],
+           [0., 9.]])
+    """
+    c = np.asarray(cov_m2, dtype=float)
+    delta = np.asarray(separation_m, dtype=float).reshape(-1)
+    m = np.asarray(reference_cov_m2, dtype=float) + np.outer(delta, delta) - c
+    if not np.all(np.isfinite(m)):
+        return np.full_like(c, np.nan)
+    lam, vec = np.linalg.eigh(0.5 * (m + m.T))
+    return (vec * np.maximum(lam, 0.0)) @ vec.T
+
+
 def hypothesis_weights(ranks) -> np.ndarray:
     """Posterior weights ``exp(-rank)``, normalised (ranks: negative log posteriors)."""
     r = np.asarray(ranks, dtype=float)

@@ -39,14 +39,16 @@ import gtsam
 import numpy as np
 
 from dtrack.backend.batch import levenberg_marquardt, lm_steps, marginal_covariances, solve_batch
+from dtrack.backend.graph import _measurement_rows
 from dtrack.backend.calibration import startup_vertical
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.graph import Problem, build_problem
 from dtrack.backend.hypotheses import Hypothesis, best, distinct, within
 from dtrack.backend.initialiser import InitResult, extend_by_dead_reckoning_steps, initialise_steps
-from dtrack.backend.integrity import hypothesis_weights, mixture_covariance, mixture_protection_level_m
-from dtrack.backend.models import StateGrid, infer_step_s
-from dtrack.backend.slices import Sliced
+from dtrack.backend.integrity import (consistency_widening, hypothesis_weights, mixture_covariance,
+                                      mixture_protection_level_m)
+from dtrack.backend.models import StateGrid, infer_step_s, layout_windows
+from dtrack.backend.slices import Sliced, lm_units
 from dtrack.backend.screen import Dropped, receivers_needed, screen_receivers
 from dtrack.errors import InsufficientDataError, NumericalError
 from dtrack.io.site import Site
@@ -201,6 +203,10 @@ class OnlineTracker:
         self._reinit_minima: list[Hypothesis] | None = None
         self._reinit_horizon_s = 0.0
         self._tasks: dict[str, Sliced] = {}  # background work in progress, by kind (runs in slices)
+        self._consistency: Sliced | None = None  # the consistency re-solve in progress (own budget)
+        self._next_consistency_s = float("inf")  # when the next one is due, s
+        self._widening: np.ndarray | None = None  # the last one's widening (d, d), m^2, held after it
+        self.consistency: list[dict] = []     # each finished one: t_s, adopted_t_s, separation_m, ...
         self._queued: list[Hypothesis] = []  # the initialiser's minima waiting for a re-check
         self._units_step = 0                  # background work units done in this step
         self.tasks: list[dict] = []           # each finished piece of background work: steps, units
@@ -356,8 +362,11 @@ class OnlineTracker:
             self._add_rows(b)
         d = self.dim
         # cov: emitted (the mixture's); cov_mode: the followed hypothesis's own, for the protection level
-        self.emitted = Columns(t_s=(), p=(d,), v=(d,), cov=(d, d), cov_mode=(d, d), latency_ms=(), cpu_ms=(),
-                               work_units=(), step_ms=(), step_cpu_ms=())
+        # cov_smoother: the smoother's own marginal (what a consistency re-solve is compared with);
+        # cov_mode = cov_smoother + the consistency widening held at the emission
+        self.emitted = Columns(t_s=(), p=(d,), v=(d,), cov=(d, d), cov_mode=(d, d), cov_smoother=(d, d),
+                               latency_ms=(), cpu_ms=(), work_units=(), step_ms=(), step_cpu_ms=())
+        self._widening = np.zeros((d, d))
         self.alternatives = Columns(row=(), hypothesis=(), emitted=(), weight=(), p=(d,))
         self.startup_s = float(buf[-1].t_s - buf[0].t_s)
         self._buffer = []
@@ -370,6 +379,8 @@ class OnlineTracker:
         self._next_reinit_s = self.config.startup_s * self.config.reinit_factor
         self._reinit_minima = None
         self._reinit_horizon_s = 0.0
+        self._next_consistency_s = (self._t_started
+                                    if self.config.consistency_check_s > 0 else float("inf"))
         # the first causal estimate: the newest buffered instant, from the start-up
         # solve; its latency is the whole start-up's processing (not the wall
         # time between the pushes that did it)
@@ -426,13 +437,16 @@ class OnlineTracker:
         cov = self.smoother.marginalCovariance(P(k))
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(cov))):
             raise RuntimeError("non-finite estimate")
-        cov_mode = np.array(cov[:d, :d])
+        cov_smoother = np.array(cov[:d, :d])
+        # the last consistency re-solve's widening (0 until one has finished)
+        cov_mode = cov_smoother + self._widening
         self._pending_alternatives = []
         p, v, cov = self._mixture(k, np.array(p[:d]), np.array(v[:d]), cov_mode)
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and np.all(np.isfinite(cov))):
             raise RuntimeError("non-finite estimate")
         self.emitted.append(t_s=float(self.grid.t0_s + k * self.grid.step_s), p=p, v=v, cov=cov,
-                            cov_mode=cov_mode, latency_ms=latency_ms, work_units=self._units_step)
+                            cov_mode=cov_mode, cov_smoother=cov_smoother, latency_ms=latency_ms,
+                            work_units=self._units_step)
         row = len(self.emitted) - 1
         for j, emitted, w, mu in self._pending_alternatives:
             self.alternatives.append(row=row, hypothesis=j, emitted=emitted, weight=w, p=mu)
@@ -477,6 +491,110 @@ class OnlineTracker:
         self._pending_alternatives = [(self._active, 1, w[self._active], p)] + [
             (j, 0, w[j], mu) for j, mu in zip(others, mus)]
         return p, v, emitted_cov
+
+    # ------------------------------------------------------------ consistency (integrity)
+
+    def _check_consistency(self, t_s: float):
+        r"""Advance the consistency re-solve by its own budget; start one when due.
+
+        The fixed-lag smoother keeps the information of the states it has
+        marginalised at the linearisation points they had then, and the
+        position information of a Doppler grows with the speed, so a noisy
+        velocity in the past states (any filter's) overstates it: measured on
+        the scenes bench, the smoother's marginal was 1.5-4x narrower than the
+        covariance of a Levenberg-Marquardt solve of the same data, which was
+        itself 1-12 m away on tracks whose error was that large
+        (docs/backend.md, *Integrity: the consistency re-solve*).
+
+        Every ``config.consistency_check_s`` the last
+        ``config.consistency_window_s`` of Dopplers (those stamped up to the
+        instant ``t_j`` just emitted, so the same data as the smoother's) are
+        re-solved by LM from the smoother's estimates, with the weak seed
+        prior on the window's first state (dropping the older data only
+        widens the covariance), in slices of ``config.consistency_units``
+        beside the other background work.  With ``C_s`` the smoother's
+        marginal of the state at ``t_j``, ``C_r`` the re-solve's and
+        ``delta`` the distance between their estimates, the emitted
+        covariances from the step it finishes on until the next one are
+        ``C_s(t) + W`` (then the hypotheses' mixture), with the widening of
+        :func:`~dtrack.backend.integrity.consistency_widening`
+
+        .. math::
+
+            W = \left[C_r + \delta \delta^T - C_s(t_j)\right]_+ ,
+
+        so they hold both the re-solve's spread and its distance from the
+        smoother; the estimates are the smoother's, unchanged.
+        """
+        cfg = self.config
+        if self._consistency is None and t_s >= self._next_consistency_s and self.smoother is not None:
+            while self._next_consistency_s <= t_s:
+                self._next_consistency_s += cfg.consistency_check_s
+            row = len(self.emitted) - 1
+            self._consistency = Sliced(self._consistency_work(
+                float(self.emitted["t_s"][row]), self.emitted["p"][row].copy(),
+                self.emitted["cov_smoother"][row].copy()), "consistency")
+            self._consistency.first_step = self._step
+        if self._consistency is None:
+            return
+        task = self._consistency
+        try:
+            task.advance(cfg.consistency_units)
+        except Exception as exc:  # noqa: BLE001 - the data of the window do not determine it
+            self._consistency = None
+            self.consistency.append({"t_s": float(t_s), "error": f"{type(exc).__name__}: {exc}"})
+            return
+        if not task.done:
+            return
+        self._consistency = None
+        out = task.result
+        widening = out.pop("widening")
+        if not np.all(np.isfinite(widening)):
+            self.consistency.append({**out, "error": "no finite widening"})
+            return
+        self._widening = widening
+        self.consistency.append({**out, "adopted_t_s": float(t_s), "first_step": task.first_step,
+                                 "last_step": self._step, "units": task.units})
+
+    def _recent_problem(self, t_from_s: float, t_to_s: float) -> Problem:
+        """The Dopplers stamped in ``[t_from_s, t_to_s]`` with their windows laid on
+        the tracker's grid (the smoother's factors: the same sigmas), from their
+        first state on, re-indexed from 0 (``grid.t0_s`` is that state's time)."""
+        head = self._head
+        t_rows = self._rows["t_s"]
+        a, b = np.searchsorted(t_rows, [t_from_s - 1e-9, t_to_s + 1e-9])
+        ids = np.array(self.site.receiver_ids)
+        meas = DopplerMeasurements(t_rows[a:b].copy(), ids[self._rows["receiver"][a:b].astype(int)],
+                                   self._rows["doppler_hz"][a:b].copy())
+        grid = StateGrid(self.grid.t0_s, self.grid.step_s, self._n_added)
+        layout = layout_windows(grid, meas.t_s, self.config.window_s)
+        view = replace(head, grid=grid, layout=layout, t_s=meas.t_s, doppler_hz=meas.doppler_hz,
+                       sigma_hz=np.full(len(meas), head.noise_sigma[0]), noise_sigma_hz=None,
+                       vertical_gain=None, **_measurement_rows(self.site, meas))
+        if self.config.vertical_online and view.has_vertical:
+            view = view.with_vertical(self._coasted(self._n_added), head.vertical)  # as the smoother's factors
+        return view.from_state(int(layout.start_index.min()))
+
+    def _consistency_work(self, t_s: float, p_smoother, cov_smoother):
+        """The re-solve of :meth:`_check_consistency` at the instant ``t_s`` just
+        emitted (a generator of work); returns its record."""
+        cfg, d = self.config, self.dim
+        pr = self._recent_problem(t_s - cfg.consistency_window_s, t_s)
+        k_first = int(np.rint((pr.grid.t0_s - self.grid.t0_s) / self.grid.step_s))
+        n = pr.n_states
+        x0 = self._coasted(k_first + n)[k_first:].copy()
+        seed_cov = np.diag(np.r_[np.full(d, cfg.seed_prior_position_std_m ** 2),
+                                 np.full(d, cfg.seed_prior_velocity_std_mps ** 2)])
+        priors = [(0, x0[0], seed_cov)]
+        sol = yield from lm_steps(pr, x0, priors=priors, max_iterations=cfg.max_iterations)
+        k = self._grid_index(t_s) - k_first
+        cov = marginal_covariances(pr, sol.x, priors=priors, states=[k])[0][:d, :d]
+        yield lm_units(n)
+        delta = sol.x[k, :d] - np.asarray(p_smoother, dtype=float)
+        widening = consistency_widening(cov_smoother, cov, delta)
+        return {"t_s": float(t_s), "widening": widening, "separation_m": float(np.linalg.norm(delta)),
+                "sigma_ratio": float(np.sqrt(np.trace(cov) / np.trace(cov_smoother))),
+                "widened_sigma_ratio": float(np.sqrt(np.trace(cov_smoother + widening) / np.trace(cov_smoother)))}
 
     def _record_window(self):
         """Copy the smoother's current estimates of the states it still holds."""
@@ -611,6 +729,8 @@ class OnlineTracker:
         except Exception as exc:  # noqa: BLE001 - a failed re-check or re-seed: recover the track
             self._tasks = {}
             self._recover_or_coast(batch, exc, None)
+        if emitted:
+            self._check_consistency(batch.t_s)
         if emitted:
             self.emitted["work_units"][-1] = self._units_step
             self.emitted["step_ms"][-1] = (time.perf_counter() - t0) * 1e3
