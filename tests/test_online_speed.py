@@ -9,6 +9,12 @@ estimate of every state) is compared with the code before the speed-ups:
 re-check near-tied start-up hypotheses, re-run the initialiser, switch or
 re-seed, and recover from failed updates (2-D and 3-D), so each path the
 speed-ups touch is pinned.  Speed itself is measured in bench/.
+
+The consistency re-solve (issue 9, ``OnlineTracker._check_consistency``)
+came after the reference and changes only the emitted covariances and
+protection levels, by widening them: with it on (the default), every other
+output still equals the reference, and the covariances and protection
+levels are at least the reference's.
 """
 
 from __future__ import annotations
@@ -33,6 +39,8 @@ REFERENCE = Path(__file__).parent / "data" / "online_before.npz"
 #: The outputs that are estimates (positions, velocities, covariances,
 #: protection levels) rather than decisions.
 CONTINUOUS = frozenset({"p", "v", "cov", "hpl", "x_online", "alt_p"}) | {f"hyp{i}_x" for i in range(8)}
+#: The outputs the consistency re-solve widens (the reference has them without it).
+WIDENED = frozenset({"cov", "hpl"})
 
 #: (name, flight, site, seed, seconds of data, steps whose update fails)
 CASES = (("V0", "V", "paper", 0, 12.0, ()),
@@ -40,14 +48,17 @@ CASES = (("V0", "V", "paper", 0, 12.0, ()),
          ("U2_3d", "U", "3d", 2, 8.0, (60,)))
 
 
-def online_outputs(flight, site_name, seed, t_max_s, fail_steps, idle=False) -> dict:
+def online_outputs(flight, site_name, seed, t_max_s, fail_steps, idle=False, consistency=True) -> dict:
     """Every output of the online tracker on one simulated case, as arrays
-    (``idle``: with calls of :meth:`OnlineTracker.catch_up` between pushes)."""
+    (``idle``: with calls of :meth:`OnlineTracker.catch_up` between pushes;
+    ``consistency``: with the consistency re-solve, as by default)."""
     site, f, rng = Scenario(flight, site_name, seed).build()
     meas, _, _ = simulate_dopplers(site, f, rng, DopplerSimConfig())
     keep = meas.t_s <= t_max_s
     meas = DopplerMeasurements(meas.t_s[keep], meas.receiver[keep], meas.doppler_hz[keep])
     cfg = resolve_noise(dataclasses.replace(BackendConfig(), background_units=200), capture=False)
+    if not consistency:
+        cfg = dataclasses.replace(cfg, consistency_check_s=0.0)
 
     def fail(step):
         if step in fail_steps:
@@ -86,10 +97,19 @@ def test_online_outputs_equal_the_code_before(case):
     assert sorted(got) == keys
     # The smallest position sigma the old code emitted on this case, m.
     sigma_min_m = float(np.sqrt(np.nanmin(np.diagonal(ref[f"{name}/cov"], axis1=1, axis2=2))))
+    widened = 0
     for k in keys:
         a, b = got[k], ref[f"{name}/{k}"]
         assert a.shape == b.shape, k
-        if k in CONTINUOUS:
+        if k == "cov":
+            # at least the reference's: the difference is positive semi-definite
+            # (to the reference's tolerance), and it is widened somewhere
+            lam = np.linalg.eigvalsh(a - b)
+            assert lam.min() >= -1e-3 * np.abs(b).max(), k
+            widened += int(np.sum(lam.max(axis=1) > 1e-3 * sigma_min_m ** 2))
+        elif k == "hpl":
+            assert np.all(a >= b * (1 - 1e-3)), k
+        elif k in CONTINUOUS:
             # The batch solves inside (start-up, re-checks) now factor a band
             # instead of a sparse LU (dtrack/backend/banded.py): the same
             # arithmetic in another order, so an LM run may stop one rounding
@@ -101,12 +121,13 @@ def test_online_outputs_equal_the_code_before(case):
             # Decisions and logs (work units, rebuilds, hypotheses' times and
             # weights): equal to float rounding.
             np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9, err_msg=k)
+    assert widened > 0
 
 
 if __name__ == "__main__":
     arrays = {}
     for name, *args in CASES:
-        arrays.update({f"{name}/{k}": v for k, v in online_outputs(*args).items()})
+        arrays.update({f"{name}/{k}": v for k, v in online_outputs(*args, consistency=False).items()})
     np.savez_compressed(REFERENCE, **arrays)
     print(f"wrote {REFERENCE}: {len(arrays)} arrays")
 
