@@ -504,7 +504,7 @@ class OnlineTracker:
         the scenes bench, the smoother's marginal was 1.5-4x narrower than the
         covariance of a Levenberg-Marquardt solve of the same data, which was
         itself 1-12 m away on tracks whose error was that large
-        (docs/backend.md, *Integrity: the consistency re-solve*).
+        (docs/backend.md, *Integrity*, consistency re-solve).
 
         Every ``config.consistency_check_s`` the last
         ``config.consistency_window_s`` of Dopplers (those stamped up to the
