@@ -96,10 +96,16 @@ def clock_section(todo, args, figures):
         draw = np.random.default_rng([seed, 11])
         offsets = np.r_[0.0, draw.uniform(-args.max_offset_s, args.max_offset_s, n_rx - 1)]
         s2, meas_off, _ = simulate(flight, site, seed, args.noise_hz, clock_offsets_s=tuple(offsets))
-        plain = BackendConfig(mode="batch", noise_hz=args.noise_hz)
-        est = BackendConfig(mode="batch", noise_hz=args.noise_hz, estimate_clock_offsets=True)
+        # the tracker is told the noise, or (--unknown-noise) estimates it
+        told = {} if args.unknown_noise else {"noise_hz": args.noise_hz}
+        plain = BackendConfig(mode="batch", **told)
+        est = BackendConfig(mode="batch", estimate_clock_offsets=True, **told)
+        detail = []
         for key, m, cfg in (("baseline", meas, plain), ("offsets_estimated", meas_off, est),
                             ("true_estimated", meas, est)):
+            if key not in args.rows:
+                rows[key].append(None)
+                continue
             out, el = track(s, m, truth, cfg)
             times[key].append(el)
             rows[key].append(out[1] if out else None)
@@ -114,6 +120,9 @@ def clock_section(todo, args, figures):
                     sigma = clock.sigmas_s.get(rid)
                     offset_sigma.append(np.inf if sigma is None else sigma)  # None: no finite sigma
                     if key == "offsets_estimated":
+                        detail.append(f"{rid} {1e3 * e:+.1f} ms (sigma {1e3 * offset_sigma[-1]:.1f}, scan "
+                                      f"{1e3 * clock.scan_s.get(rid, np.nan):.0f}, "
+                                      f"{'obs' if rid in clock.offsets_s else 'unobs'})")
                         if rid in clock.offsets_s:
                             observable += 1
                             worst.append((abs(e), f"{flight}/{site}/{seed}/{rid}", clock.sigmas_s[rid]))
@@ -123,9 +132,13 @@ def clock_section(todo, args, figures):
         print(f"[clock] {flight}/{site}/{seed} ({dur:.0f} s): p90 true clocks "
               f"{error_quantile_m(b, 0.9) if b is not None else float('nan'):.3f} m, offsets estimated "
               f"{error_quantile_m(o, 0.9) if o is not None else float('nan'):.3f} m; offsets "
-              f"{np.round(1e3 * offsets[1:]).astype(int).tolist()} ms", flush=True)
-    ok = [i for i in range(len(todo)) if all(rows[k][i] is not None for k in rows)]
+              f"{np.round(1e3 * offsets[1:]).astype(int).tolist()} ms; errors " + ", ".join(detail), flush=True)
+    ok = [i for i in range(len(todo)) if all(rows[k][i] is not None for k in rows if k in args.rows)]
+    for k in list(rows):
+        if k not in args.rows:
+            del rows[k]
     p90 = {k: error_quantile_m(np.concatenate([rows[k][i] for i in ok]), 0.9) for k in rows}
+    p90.setdefault("true_estimated", float("nan"))
     within = float(np.mean([w[0] <= WITHIN_S for w in worst])) if worst else float("nan")
     z = np.abs(np.array(offset_err)) / np.array(offset_sigma)
     worst.sort(reverse=True)
@@ -137,7 +150,7 @@ def clock_section(todo, args, figures):
            "abs_error_over_sigma_below_3": float(np.mean(z < 3)) if len(z) else float("nan"),
            "worst_observable": [{"abs_error_ms": 1e3 * w[0], "case": w[1], "sigma_ms": 1e3 * w[2]}
                                 for w in worst[:5]],
-           "median_time_s": {k: float(np.median(v)) for k, v in times.items()}}
+           "median_time_s": {k: float(np.median(v)) for k, v in times.items() if v}}
     figures["clock"] = fig
     print(f"[clock] {len(ok)} of {len(todo)} runs tracked in all three rows: pooled p90 true clocks "
           f"{p90['baseline']:.3f} m, offsets (up to +-{args.max_offset_s:g} s) estimated "
@@ -196,6 +209,10 @@ def main(argv=None):
     p.add_argument("--max-offset-s", type=float, default=1.0)
     p.add_argument("--sections", default="clock,grid")
     p.add_argument("--limit", type=int, default=0, help="at most this many cases (0: all)")
+    p.add_argument("--unknown-noise", action="store_true",
+                   help="the tracker is not told the noise (it estimates it); --noise-hz is the simulator's")
+    p.add_argument("--rows", default="baseline,offsets_estimated,true_estimated",
+                   help="clock section: which rows to run (baseline and offsets_estimated at least)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     t0 = time.perf_counter()

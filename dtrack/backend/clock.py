@@ -29,7 +29,14 @@ to about 1 s").
 2. The joint minimum of the track and the offsets
    (:func:`dtrack.backend.batch.levenberg_marquardt`: Newton steps on the
    offsets' profile cost, the track re-solved at each).
-3. Observability: the offsets' covariance is the inverse of their profile
+3. Calibration with the offsets on (:func:`calibrate_with_clocks`): the
+   noise per receiver, its correlation, ``q`` and the vertical motion
+   (:func:`dtrack.backend.calibration.calibrate`) with the offsets held at
+   their estimates (their windows interpolated as in the joint solve), then
+   the joint solve again with the calibrated weights, until the offsets
+   settle.  Holding them costs the variance components ``n_clock`` of
+   thousands of degrees of freedom, and keeps the leverages banded.
+4. Observability: the offsets' covariance is the inverse of their profile
    information (:func:`dtrack.backend.batch.profile_information`: the exact
    Hessian of the cost with the track re-solved, by differences; the
    Gauss-Newton Schur complement was up to sevenfold overconfident), so it
@@ -42,7 +49,7 @@ to about 1 s").
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -54,6 +61,8 @@ from dtrack.types import DopplerMeasurements
 
 #: Rounds of scan and re-solve at most (each round usually settles one receiver).
 SCAN_ROUNDS = 6
+#: Rounds of calibration (offsets held) and joint re-solve (offsets free) at most.
+CALIBRATION_ROUNDS = 3
 
 
 @dataclass
@@ -211,6 +220,45 @@ def estimate_clock_offsets(site: Site, measurements: DopplerMeasurements, proble
     for r in np.flatnonzero(free):
         est.estimates_s[ids[r]] = float(problem.clocks[r])
     return problem, x, est
+
+
+def calibrate_with_clocks(problem: Problem, x, calibrate_fn):
+    """Noise, motion and vertical motion from the data with the offsets on (module doc, 3).
+
+    Parameters
+    ----------
+    problem : Problem
+        With free offsets, at the joint solution ``x``.
+    x : ndarray, shape (n, 2 d)
+    calibrate_fn : callable
+        ``calibrate_fn(problem, x, start) -> (problem, x, calibration)`` on a
+        problem without free offsets (:func:`dtrack.backend.tracker.calibration_step`);
+        ``start`` is the previous round's calibration or None.
+
+    Returns
+    -------
+    problem : Problem
+        With the calibrated sigmas and ``q``, the offsets free and laid out at
+        their estimates.
+    x : ndarray
+        The joint solution with them.
+    calibration : Calibration
+        The last round's.
+    """
+    free = problem.clock_free
+    tolerance = problem.config.clock_search_step_s / 10
+    calib = None
+    for _ in range(CALIBRATION_ROUNDS):
+        # offsets held, windows interpolated as when they are free (one model)
+        held = replace(problem, clock_free=None, clock_interp=free)
+        pr, x, calib = calibrate_fn(held, x, calib)
+        before = problem.clocks[free]
+        problem = replace(pr, clock_free=free, clock_interp=None)
+        sol = levenberg_marquardt(problem, x, max_iterations=problem.config.max_iterations)
+        problem, x = sol.problem_of(problem), sol.x
+        if np.max(np.abs(problem.clocks[free] - before), initial=0.0) < tolerance:
+            break
+    return problem, x, calib
 
 
 def _relaid(site, measurements, problem, x, clock, free):

@@ -49,7 +49,7 @@ from scipy import stats
 
 from dtrack.backend.banded import single_threaded_blas
 from dtrack.backend.batch import BatchResult, Solution, solve_batch
-from dtrack.backend.clock import ClockEstimate, clock_report, estimate_clock_offsets
+from dtrack.backend.clock import ClockEstimate, calibrate_with_clocks, clock_report, estimate_clock_offsets
 from dtrack.backend.calibration import MIN_DOF, MISFIT_OVERLAP_FACTOR, Calibration, calibrate
 from dtrack.backend.calibration import apply as apply_calibration
 from dtrack.backend.config import BackendConfig
@@ -282,9 +282,11 @@ def distinct_hypotheses(hypotheses, followed: int, config: BackendConfig) -> tup
     return [hypotheses[i] for i in kept], kept.index(followed)
 
 
-def calibration_step(problem: Problem, x, config: BackendConfig) -> tuple[Problem, np.ndarray, Calibration]:
+def calibration_step(problem: Problem, x, config: BackendConfig, start: Calibration | None = None
+                     ) -> tuple[Problem, np.ndarray, Calibration]:
     """Noise and motion from the data (:func:`dtrack.backend.calibration.calibrate`),
-    for what ``config`` leaves to them (``estimate_noise``, ``estimate_motion``).
+    for what ``config`` leaves to them (``estimate_noise``, ``estimate_motion``),
+    from ``start`` (a previous calibration) when given.
 
     Returns the calibrated problem, the track re-solved on it and the
     calibration.
@@ -293,7 +295,7 @@ def calibration_step(problem: Problem, x, config: BackendConfig) -> tuple[Proble
     return calibrate(problem, x, estimate_noise=bool(config.estimate_noise),
                      estimate_motion=bool(config.estimate_motion), noise_model=config.noise_model,
                      reject_sigma=config.reject_sigma, max_iterations=config.max_iterations,
-                     estimate_vertical=bool(config.estimate_vertical))
+                     estimate_vertical=bool(config.estimate_vertical), start=start)
 
 
 def vertical_start(problem: Problem, track, config: BackendConfig) -> Problem:
@@ -368,10 +370,11 @@ def _with_clocks(site: Site, measurements: DopplerMeasurements, problem: Problem
     (:func:`calibration_step`), then the outlier rejection and covariances of
     :func:`reject_outliers`.
 
-    The calibration's degrees of freedom assume that each Doppler reaches only
-    the states around its window; a free clock offset reaches every Doppler of
-    its receiver, so with offsets estimated the noise and motion stay as
-    configured.
+    With offsets estimated, the calibration runs with them held at their
+    estimates and the offsets are re-solved with its weights, in turn
+    (:func:`~dtrack.backend.clock.calibrate_with_clocks`): the leverages
+    assume that each Doppler reaches only the states around its window, and a
+    free offset reaches every Doppler of its receiver.
 
     Returns
     -------
@@ -382,6 +385,11 @@ def _with_clocks(site: Site, measurements: DopplerMeasurements, problem: Problem
     est = calib = None
     if config.estimate_clock_offsets:
         problem, x, est = estimate_clock_offsets(site, measurements, problem, x)
+        if problem.n_clock:
+            problem, x, calib = calibrate_with_clocks(
+                problem, x, lambda pr, x0, start: calibration_step(pr, x0, config, start))
+        else:
+            problem, x, calib = calibration_step(problem, x, config)
     else:
         problem, x, calib = calibration_step(problem, x, config)
     problem, final, rejected = reject_outliers(site, measurements, problem, x, config, calib)
