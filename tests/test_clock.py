@@ -64,30 +64,38 @@ def test_clocked_linearisation_equals_gtsam_and_marginals_the_dense_inverse():
     np.testing.assert_allclose(clock_cov, full[-2:, -2:], rtol=1e-6)
 
 
-def test_an_offset_of_0_3_s_is_recovered_within_10_ms():
+def test_an_offset_of_0_3_s_is_recovered_with_an_honest_sigma_and_the_noise_unknown():
     """A receiver whose clock runs 0.3 s ahead, on a curving four-receiver flight at
-    0.05 Hz (a strong echo): the coarse scan and the joint solve find it within 10 ms and call it
-    observable; the track stays as good as with true clocks."""
+    0.05 Hz (a strong echo) that the tracker is not told: the coarse scan, the joint
+    solve and the calibration with the offsets on find the offset within 3 of its
+    sigmas (under 10 ms), the other offsets within 3 of theirs; an offset reported
+    observable lies within 10 ms; the noise is estimated to 20 %; the track stays as
+    good as with true clocks."""
     offsets = (0.0, 0.3, 0.0, 0.0)
     site, flight, meas = _case("U", "four-receivers", 3, noise_hz=0.05, clock_offsets_s=offsets)
     meas = _first(meas, 14.0)
-    cfg = BackendConfig(mode="batch", noise_hz=0.05, estimate_clock_offsets=True, clock_search_s=0.5)
+    cfg = BackendConfig(mode="batch", estimate_clock_offsets=True, clock_search_s=0.5)
     result = track_measurements(site, meas, cfg)
     clock = result.clock
-    assert "rx2" in clock.offsets_s, clock.unobservable
-    assert abs(clock.offsets_s["rx2"] - 0.3) < 0.010
     assert clock.offsets_s["rx1"] == 0.0
-    for rid in ("rx3", "rx4"):
+    for rid, true_s in zip(("rx2", "rx3", "rx4"), offsets[1:]):
+        sigma = clock.sigmas_s[rid]
+        assert abs(clock.estimates_s[rid] - true_s) < 3 * sigma, (rid, clock.estimates_s[rid], sigma)
+        assert (rid in clock.offsets_s) == (sigma <= cfg.clock_max_sigma_s)
         if rid in clock.offsets_s:
-            assert abs(clock.offsets_s[rid]) < 0.010
+            assert abs(clock.offsets_s[rid] - true_s) < 0.010
+    assert clock.sigmas_s["rx2"] < 0.010
+    calib = result.calibration
+    assert calib.estimated_noise
+    np.testing.assert_allclose(calib.noise_hz, 0.05, rtol=0.2)
     truth = truth_of(flight, 0.05, planar=False)
     _, err = position_errors_m(result.track, truth)
     _, _, true_meas = _case("U", "four-receivers", 3, noise_hz=0.05)
-    base = track_measurements(site, _first(true_meas, 14.0), BackendConfig(mode="batch", noise_hz=0.05))
+    base = track_measurements(site, _first(true_meas, 14.0), BackendConfig(mode="batch"))
     _, err0 = position_errors_m(base.track, truth)
     assert error_quantile_m(err, 0.9) < 1.2 * error_quantile_m(err0, 0.9) + 0.02
     summary = clock.summary()
-    assert summary["clock_offsets_s"]["rx2"] == pytest.approx(0.3, abs=0.010)
+    assert set(summary["clock_offsets_s"]) | set(summary["clock_offsets_unobservable"]) == {"rx1", "rx2", "rx3", "rx4"}
 
 
 def test_a_short_flight_reports_its_offsets_as_unobservable():
@@ -146,5 +154,6 @@ def test_clock_estimation_is_declared_and_off_by_default():
     cfg = BackendConfig()
     assert cfg.estimate_clock_offsets is False
     assert cfg.clock_prior_std_s == 1.0
+    assert 3 * cfg.clock_max_sigma_s == pytest.approx(0.010)  # reported: within 10 ms at 3 sigma
     with pytest.raises(Exception, match="clock_prior_std_s"):
         BackendConfig(clock_prior_std_s=0.0)

@@ -36,7 +36,15 @@ to about 1 s").
    the joint solve again with the calibrated weights, until the offsets
    settle.  Holding them costs the variance components ``n_clock`` of
    thousands of degrees of freedom, and keeps the leverages banded.
-4. Observability: the offsets' covariance is the inverse of their profile
+4. Recheck (:func:`recheck_offsets`): the scan of step 1 reads each offset
+   against a track that its own receiver bent, and beyond about 0.5 s it
+   often started the joint solve in a wrong basin.  With the calibrated
+   track, each receiver is scanned again against the track of the other
+   receivers alone (its own Dopplers left out, offsets held); where that
+   scan's minimum lies more than :data:`RECHECK_STEPS` scan steps from the
+   estimate, the joint solve starts again from it, and the result is kept
+   when its cost (with the offsets' prior) is lower; then step 3 again.
+5. Observability: the offsets' covariance is the inverse of their profile
    information (:func:`dtrack.backend.batch.profile_information`: the exact
    Hessian of the cost with the track re-solved, by differences; the
    Gauss-Newton Schur complement was up to sevenfold overconfident), so it
@@ -54,6 +62,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from dtrack.backend.batch import levenberg_marquardt
+from dtrack.backend.calibration import apply as apply_calibration
 from dtrack.backend.graph import Problem, build_problem
 from dtrack.backend.models import StateGrid, layout_windows, predict_doppler
 from dtrack.io.site import Site
@@ -63,6 +72,9 @@ from dtrack.types import DopplerMeasurements
 SCAN_ROUNDS = 6
 #: Rounds of calibration (offsets held) and joint re-solve (offsets free) at most.
 CALIBRATION_ROUNDS = 3
+#: A recheck scan whose minimum is further than this many scan steps from an
+#: offset's estimate starts a joint solve from it (:func:`recheck_offsets`).
+RECHECK_STEPS = 3
 
 
 @dataclass
@@ -90,6 +102,9 @@ class ClockEstimate:
     unobservable: dict = field(default_factory=dict)
     scan_s: dict = field(default_factory=dict)
     estimates_s: dict = field(default_factory=dict)
+    #: Recheck scans that started a joint solve elsewhere: receiver id to
+    #: (estimate before, start, whether the solve from it was kept), s.
+    rechecks: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
         """The summary.json entries (contract 1.1: ``clock_offsets_s``)."""
@@ -222,7 +237,64 @@ def estimate_clock_offsets(site: Site, measurements: DopplerMeasurements, proble
     return problem, x, est
 
 
-def calibrate_with_clocks(problem: Problem, x, calibrate_fn):
+def recheck_offsets(site: Site, problem: Problem, x, estimate: ClockEstimate, calibration=None):
+    """Each free offset scanned against the track of the other receivers (module doc, 4).
+
+    Parameters
+    ----------
+    site : Site
+    problem : Problem
+        With free offsets, at the joint solution ``x`` (calibrated).
+    x : ndarray, shape (n, 2 d)
+    estimate : ClockEstimate
+        Its ``rechecks`` record each solve started elsewhere.
+    calibration : Calibration, optional
+        ``problem``'s (:func:`calibrate_with_clocks`): a solve started elsewhere
+        is on the grid of its own corrected instants, with these weights.
+
+    Returns
+    -------
+    problem, x
+        The lowest-cost joint solution found (``problem`` laid out at its offsets).
+    moved : bool
+        Whether it is another than the one given.
+    """
+    cfg = problem.config
+    if cfg.clock_search_s <= 0:
+        return problem, x, False
+    ids = problem.site.receiver_ids
+    free = problem.clock_free
+    held = replace(problem, clock_free=None, clock_interp=free)
+    cost = problem.cost(x)
+    moved = False
+    for r in problem.free_receivers:
+        others = held.select(problem.receiver_index != r)
+        if others.n_measurements == 0:
+            continue
+        x_r = levenberg_marquardt(others, x, max_iterations=cfg.max_iterations).x
+        offsets, scan = scan_offset(problem, x_r, int(r), cfg.clock_search_s, cfg.clock_search_step_s)
+        if np.all(np.isnan(scan)):
+            continue
+        start = float(offsets[int(np.nanargmin(scan))])
+        now = float(problem.clocks[r])
+        if abs(start - now) <= RECHECK_STEPS * cfg.clock_search_step_s:
+            continue
+        clock = problem.clocks.copy()
+        clock[r] = start
+        trial, x0 = _relaid(site, _measurements(problem), problem, x, clock, free)
+        if calibration is not None:
+            trial = apply_calibration(trial.with_vertical(x0), calibration)
+        sol = levenberg_marquardt(trial, x0, max_iterations=cfg.max_iterations)
+        trial, x_t = sol.problem_of(trial), sol.x
+        c_t = trial.cost(x_t)
+        kept = bool(c_t < cost)
+        estimate.rechecks[ids[r]] = (now, start, kept)
+        if kept:
+            problem, x, cost, moved = trial, x_t, c_t, True
+    return problem, x, moved
+
+
+def calibrate_with_clocks(problem: Problem, x, calibrate_fn, start=None):
     """Noise, motion and vertical motion from the data with the offsets on (module doc, 3).
 
     Parameters
@@ -234,6 +306,8 @@ def calibrate_with_clocks(problem: Problem, x, calibrate_fn):
         ``calibrate_fn(problem, x, start) -> (problem, x, calibration)`` on a
         problem without free offsets (:func:`dtrack.backend.tracker.calibration_step`);
         ``start`` is the previous round's calibration or None.
+    start : Calibration, optional
+        The first round's starting values.
 
     Returns
     -------
@@ -247,7 +321,7 @@ def calibrate_with_clocks(problem: Problem, x, calibrate_fn):
     """
     free = problem.clock_free
     tolerance = problem.config.clock_search_step_s / 10
-    calib = None
+    calib = start
     for _ in range(CALIBRATION_ROUNDS):
         # offsets held, windows interpolated as when they are free (one model)
         held = replace(problem, clock_free=None, clock_interp=free)
@@ -259,6 +333,12 @@ def calibrate_with_clocks(problem: Problem, x, calibrate_fn):
         if np.max(np.abs(problem.clocks[free] - before), initial=0.0) < tolerance:
             break
     return problem, x, calib
+
+
+def _measurements(problem: Problem) -> DopplerMeasurements:
+    """The Dopplers of ``problem``, stamps as received."""
+    return DopplerMeasurements(problem.t_s, np.asarray(problem.site.receiver_ids)[problem.receiver_index],
+                               problem.doppler_hz)
 
 
 def _relaid(site, measurements, problem, x, clock, free):
@@ -292,8 +372,8 @@ def clock_report(estimate: ClockEstimate, problem: Problem, clock_covariance) ->
             est.unobservable[rid] = (f"the cost does not curve up around the offset on {span:.1f} s of data "
                                      "(a flat or bumpy profile): the data do not fix it")
         elif sigma > cfg.clock_max_sigma_s:
-            est.unobservable[rid] = (f"sigma {1e3 * sigma:.0f} ms > clock_max_sigma_s = "
-                                     f"{1e3 * cfg.clock_max_sigma_s:g} ms on {span:.1f} s of data: the "
+            est.unobservable[rid] = (f"sigma {1e3 * sigma:.1f} ms > clock_max_sigma_s = "
+                                     f"{1e3 * cfg.clock_max_sigma_s:.1f} ms on {span:.1f} s of data: the "
                                      "Dopplers change too little (a straight or short flight, few receivers) "
                                      "to fix the offset")
         else:

@@ -190,8 +190,9 @@ class BackendConfig:
     clock_search_s: float = param(1.0, "Coarse scan of each clock offset over +-this before the joint solve "
                                   "(0: no scan, the joint solve starts from zero).", unit="s", ge=0)
     clock_search_step_s: float = param(0.01, "Spacing of the coarse clock scan.", unit="s", gt=0)
-    clock_max_sigma_s: float = param(0.01, "An estimated clock offset whose standard deviation exceeds this "
-                                     "is reported as unobservable (not as a value).", unit="s", gt=0)
+    clock_max_sigma_s: float = param(0.01 / 3, "An estimated clock offset whose standard deviation exceeds "
+                                     "this is reported as unobservable (not as a value); a third of 10 ms, so "
+                                     "an offset reported lies within 10 ms at 3 sigma.", unit="s", gt=0)
     continuation_growth: float = param(1.5, "3-D continuation: the solved span grows by this factor per "
                                        "stage.", unit="1", gt=1)
 

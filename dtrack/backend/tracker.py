@@ -49,7 +49,8 @@ from scipy import stats
 
 from dtrack.backend.banded import single_threaded_blas
 from dtrack.backend.batch import BatchResult, Solution, solve_batch
-from dtrack.backend.clock import ClockEstimate, calibrate_with_clocks, clock_report, estimate_clock_offsets
+from dtrack.backend.clock import (ClockEstimate, calibrate_with_clocks, clock_report, estimate_clock_offsets,
+                                  recheck_offsets)
 from dtrack.backend.calibration import MIN_DOF, MISFIT_OVERLAP_FACTOR, Calibration, calibrate
 from dtrack.backend.calibration import apply as apply_calibration
 from dtrack.backend.config import BackendConfig
@@ -386,8 +387,11 @@ def _with_clocks(site: Site, measurements: DopplerMeasurements, problem: Problem
     if config.estimate_clock_offsets:
         problem, x, est = estimate_clock_offsets(site, measurements, problem, x)
         if problem.n_clock:
-            problem, x, calib = calibrate_with_clocks(
-                problem, x, lambda pr, x0, start: calibration_step(pr, x0, config, start))
+            step = lambda pr, x0, start: calibration_step(pr, x0, config, start)  # noqa: E731
+            problem, x, calib = calibrate_with_clocks(problem, x, step)
+            problem, x, moved = recheck_offsets(site, problem, x, est, calib)
+            if moved:
+                problem, x, calib = calibrate_with_clocks(problem, x, step, calib)
         else:
             problem, x, calib = calibration_step(problem, x, config)
     else:
