@@ -264,10 +264,11 @@ def recheck_offsets(site: Site, problem: Problem, x, estimate: ClockEstimate, ca
         return problem, x, False
     ids = problem.site.receiver_ids
     free = problem.clock_free
-    held = replace(problem, clock_free=None, clock_interp=free)
     cost = problem.cost(x)
     moved = False
     for r in problem.free_receivers:
+        # offsets held (on the grid of the last solution kept)
+        held = replace(problem, clock_free=None, clock_interp=free)
         others = held.select(problem.receiver_index != r)
         if others.n_measurements == 0:
             continue
