@@ -89,6 +89,7 @@ def track(site, meas, truth, config):
 def clock_section(todo, args, figures):
     rows = {"baseline": [], "offsets_estimated": [], "true_estimated": []}
     offset_err, offset_sigma, observable, unobservable, worst = [], [], 0, 0, []
+    shifted = []  # (error, sigma) of every offset estimated from shifted stamps, s
     times = {k: [] for k in rows}
     for flight, site, seed, dur in todo:
         s, meas, truth = simulate(flight, site, seed, args.noise_hz)
@@ -120,6 +121,7 @@ def clock_section(todo, args, figures):
                     sigma = clock.sigmas_s.get(rid)
                     offset_sigma.append(np.inf if sigma is None else sigma)  # None: no finite sigma
                     if key == "offsets_estimated":
+                        shifted.append((e, offset_sigma[-1]))
                         detail.append(f"{rid} {1e3 * e:+.1f} ms (sigma {1e3 * offset_sigma[-1]:.1f}, scan "
                                       f"{1e3 * clock.scan_s.get(rid, np.nan):.0f}, "
                                       f"{'obs' if rid in clock.offsets_s else 'unobs'})")
@@ -151,6 +153,12 @@ def clock_section(todo, args, figures):
            "worst_observable": [{"abs_error_ms": 1e3 * w[0], "case": w[1], "sigma_ms": 1e3 * w[2]}
                                 for w in worst[:5]],
            "median_time_s": {k: float(np.median(v)) for k, v in times.items() if v}}
+    es = np.array(shifted).reshape(-1, 2)
+    for name, cut in (("sigma_le_10ms", 0.010), ("sigma_le_3p3ms", 0.010 / 3)):
+        sel = es[:, 1] <= cut
+        fig[f"offsets_{name}"] = int(sel.sum())
+        fig[f"offsets_{name}_within_10ms"] = float(np.mean(np.abs(es[sel, 0]) <= WITHIN_S)) if sel.any() else None
+    fig["shifted_abs_error_over_sigma_below_3"] = float(np.mean(np.abs(es[:, 0]) < 3 * es[:, 1])) if len(es) else None
     figures["clock"] = fig
     print(f"[clock] {len(ok)} of {len(todo)} runs tracked in all three rows: pooled p90 true clocks "
           f"{p90['baseline']:.3f} m, offsets (up to +-{args.max_offset_s:g} s) estimated "
@@ -159,6 +167,10 @@ def clock_section(todo, args, figures):
     print(f"[clock] offsets reported observable {observable}, within 10 ms {100 * within:.0f} %; unobservable "
           f"{unobservable}; |error|/sigma < 3 for {100 * fig['abs_error_over_sigma_below_3']:.0f} % of "
           f"{len(z)} estimates; worst observable {fig['worst_observable'][:3]}")
+    print(f"[clock] offsets from shifted stamps: {len(es)}; |error| < 3 sigma for "
+          f"{fig['shifted_abs_error_over_sigma_below_3']}; sigma <= 10 ms: {fig['offsets_sigma_le_10ms']} "
+          f"(within 10 ms: {fig['offsets_sigma_le_10ms_within_10ms']}); sigma <= 3.3 ms: "
+          f"{fig['offsets_sigma_le_3p3ms']} (within 10 ms: {fig['offsets_sigma_le_3p3ms_within_10ms']})")
     print(f"[clock] median batch time: " + ", ".join(f"{k} {v:.2f} s" for k, v in fig["median_time_s"].items()))
 
 
