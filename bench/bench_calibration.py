@@ -75,13 +75,15 @@ def simulate(flight, site, seed, noise_hz, **sim):
 
 
 def track(site, meas, truth, config):
-    t0 = time.perf_counter()
+    """(result, errors) or None, and the CPU seconds of this process (the wall clock of a
+    shared machine runs several times its CPU time)."""
+    t0 = time.process_time()
     try:
         result = track_measurements(site, meas, config)
     except Exception as exc:  # noqa: BLE001 - counted, printed
         print(f"  ({type(exc).__name__}: {exc})", flush=True)
-        return None, time.perf_counter() - t0
-    elapsed = time.perf_counter() - t0
+        return None, time.process_time() - t0
+    elapsed = time.process_time() - t0
     _, err = position_errors_m(result.track, truth)
     return (result, err), elapsed
 
@@ -171,7 +173,7 @@ def clock_section(todo, args, figures):
           f"{fig['shifted_abs_error_over_sigma_below_3']}; sigma <= 10 ms: {fig['offsets_sigma_le_10ms']} "
           f"(within 10 ms: {fig['offsets_sigma_le_10ms_within_10ms']}); sigma <= 3.3 ms: "
           f"{fig['offsets_sigma_le_3p3ms']} (within 10 ms: {fig['offsets_sigma_le_3p3ms_within_10ms']})")
-    print(f"[clock] median batch time: " + ", ".join(f"{k} {v:.2f} s" for k, v in fig["median_time_s"].items()))
+    print(f"[clock] median batch CPU time: " + ", ".join(f"{k} {v:.2f} s" for k, v in fig["median_time_s"].items()))
 
 
 def grid_section(todo, args, figures):
