@@ -3,11 +3,14 @@
 The truth is the simulator's (independent of the tracker): stamps shifted by
 a known clock offset, windows on per-receiver grid phases."""
 
+from dataclasses import replace
+
 import gtsam
 import numpy as np
 import pytest
 
 from dtrack.backend.batch import levenberg_marquardt, marginal_covariances
+from dtrack.backend.clock import ClockEstimate, recheck_offsets
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.graph import build_problem
 from dtrack.backend.models import infer_step_s
@@ -96,6 +99,36 @@ def test_an_offset_of_0_3_s_is_recovered_with_an_honest_sigma_and_the_noise_unkn
     assert error_quantile_m(err, 0.9) < 1.2 * error_quantile_m(err0, 0.9) + 0.02
     summary = clock.summary()
     assert set(summary["clock_offsets_s"]) | set(summary["clock_offsets_unobservable"]) == {"rx1", "rx2", "rx3", "rx4"}
+
+
+def test_recheck_finds_an_offset_the_joint_solve_started_0_25_s_from():
+    """rx2's clock runs 0.3 s ahead; the track is solved with it held at 0.55 s (a
+    wrong basin: a quarter of a second away, its track bent towards it).  The recheck
+    scans rx2 against the track of the other three receivers, starts a joint solve
+    from that scan's minimum, keeps it for its lower cost, and ends in the minimum
+    that a joint solve from the true offsets and the true track reaches."""
+    truth_s = 0.3
+    site, flight, meas = _case("U", "four-receivers", 3, noise_hz=0.05, clock_offsets_s=(0.0, truth_s, 0.0, 0.0))
+    meas = _first(meas, 10.0)
+    cfg = BackendConfig(mode="batch", noise_hz=0.05, estimate_clock_offsets=True)
+    free = [False, True, True, True]
+    pr = build_problem(site, meas, cfg, clock_s=np.array([0.0, truth_s + 0.25, 0.0, 0.0]), clock_free=free)
+    t = pr.grid.t_s
+    x0 = np.column_stack([flight.position_at(t)[:, :2], flight.velocity_at(t)[:, :2]])
+    held = replace(pr, clock_free=None, clock_interp=pr.clock_free)
+    x = levenberg_marquardt(held, x0).x
+    est = ClockEstimate("rx1")
+    pr2, x2, moved = recheck_offsets(site, pr, x, est)
+    assert moved
+    before, start, kept = est.rechecks["rx2"]
+    assert before == pytest.approx(truth_s + 0.25) and kept
+    assert abs(start - truth_s) < 0.05  # the scan against the others' track
+    assert pr2.cost(x2) < pr.cost(x)
+    right = build_problem(site, meas, cfg, clock_s=np.array([0.0, truth_s, 0.0, 0.0]), clock_free=free)
+    t = right.grid.t_s
+    sol = levenberg_marquardt(right, np.column_stack([flight.position_at(t)[:, :2], flight.velocity_at(t)[:, :2]]))
+    np.testing.assert_allclose(pr2.clocks, sol.clock_s, atol=0.001)
+    assert pr2.cost(x2) == pytest.approx(sol.cost, rel=1e-3)
 
 
 def test_a_short_flight_reports_its_offsets_as_unobservable():
