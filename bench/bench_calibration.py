@@ -126,7 +126,12 @@ def clock_section(todo, args, figures):
                         shifted.append((e, offset_sigma[-1]))
                         detail.append(f"{rid} {1e3 * e:+.1f} ms (sigma {1e3 * offset_sigma[-1]:.1f}, scan "
                                       f"{1e3 * clock.scan_s.get(rid, np.nan):.0f}, "
-                                      f"{'obs' if rid in clock.offsets_s else 'unobs'})")
+                                      f"{'obs' if rid in clock.offsets_s else 'unobs'}"
+                                      + ("" if rid not in clock.rechecks else
+                                         ", recheck {:.0f} -> {:.0f} ms {}".format(
+                                             1e3 * clock.rechecks[rid][0], 1e3 * clock.rechecks[rid][1],
+                                             "kept" if clock.rechecks[rid][2] else "not kept"))
+                                      + ")")
                         if rid in clock.offsets_s:
                             observable += 1
                             worst.append((abs(e), f"{flight}/{site}/{seed}/{rid}", clock.sigmas_s[rid]))
