@@ -44,6 +44,9 @@ to about 1 s").
    scan's minimum lies more than :data:`RECHECK_STEPS` scan steps from the
    estimate, the joint solve starts again from it, and the result is kept
    when its cost (with the offsets' prior) is lower; then step 3 again.
+   The reference is scanned too: all the others off by one shift together
+   (each alone then scans right) is its offset, tried as the others shifted
+   back by it on a track relabelled as much later.
 5. Observability: the offsets' covariance is the inverse of their profile
    information (:func:`dtrack.backend.batch.profile_information`: the exact
    Hessian of the cost with the track re-solved, by differences; the
@@ -230,8 +233,7 @@ def estimate_clock_offsets(site: Site, measurements: DopplerMeasurements, proble
             problem, x = _relaid(site, measurements, problem, x, clock, None)
             x = levenberg_marquardt(problem, x, max_iterations=cfg.max_iterations).x
     problem, x = _relaid(site, measurements, problem, x, clock, free)
-    sol = levenberg_marquardt(problem, x, max_iterations=cfg.max_iterations)
-    problem, x = sol.problem_of(problem), sol.x
+    problem, x = joint_solve(problem, x)
     for r in np.flatnonzero(free):
         est.estimates_s[ids[r]] = float(problem.clocks[r])
     return problem, x, est
@@ -266,7 +268,11 @@ def recheck_offsets(site: Site, problem: Problem, x, estimate: ClockEstimate, ca
     free = problem.clock_free
     cost = problem.cost(x)
     moved = False
-    for r in problem.free_receivers:
+    have = np.bincount(problem.receiver_index, minlength=len(ids)) > 0
+    # the reference too: its offset is 0 by definition, but the others can all be off by
+    # one shift together (each alone then scans right), which is the reference's
+    refs = [int(g) for g in np.flatnonzero(have & ~free)][:1]
+    for r in [*problem.free_receivers, *refs]:
         # offsets held (on the grid of the last solution kept)
         held = replace(problem, clock_free=None, clock_interp=free)
         others = held.select(problem.receiver_index != r)
@@ -281,12 +287,19 @@ def recheck_offsets(site: Site, problem: Problem, x, estimate: ClockEstimate, ca
         if abs(start - now) <= RECHECK_STEPS * cfg.clock_search_step_s:
             continue
         clock = problem.clocks.copy()
-        clock[r] = start
-        trial, x0 = _relaid(site, _measurements(problem), problem, x, clock, free)
+        shifted = problem
+        if free[r]:
+            clock[r] = start
+        else:
+            # the reference at ``start`` is the others at ``d - start`` on a track
+            # ``start`` later: the track's instants relabelled, no state moved
+            clock[free] -= start
+            g = problem.grid
+            shifted = replace(problem, grid=StateGrid(g.t0_s + start, g.step_s, g.n))
+        trial, x0 = _relaid(site, _measurements(problem), shifted, x, clock, free)
         if calibration is not None:
             trial = apply_calibration(trial.with_vertical(x0), calibration)
-        sol = levenberg_marquardt(trial, x0, max_iterations=cfg.max_iterations)
-        trial, x_t = sol.problem_of(trial), sol.x
+        trial, x_t = joint_solve(trial, x0)
         c_t = trial.cost(x_t)
         kept = bool(c_t < cost)
         estimate.rechecks[ids[r]] = (now, start, kept)
@@ -329,11 +342,36 @@ def calibrate_with_clocks(problem: Problem, x, calibrate_fn, start=None):
         pr, x, calib = calibrate_fn(held, x, calib)
         before = problem.clocks[free]
         problem = replace(pr, clock_free=free, clock_interp=None)
-        sol = levenberg_marquardt(problem, x, max_iterations=problem.config.max_iterations)
-        problem, x = sol.problem_of(problem), sol.x
+        problem, x = joint_solve(problem, x)
         if np.max(np.abs(problem.clocks[free] - before), initial=0.0) < tolerance:
             break
     return problem, x, calib
+
+
+def joint_solve(problem: Problem, x):
+    """The joint minimum of the track and the free offsets from ``x``
+    (:func:`dtrack.backend.batch.levenberg_marquardt`), kept only while every
+    offset stays within the scanned ``-+clock_search_s`` (and a scan step):
+    where the profile is flat (1 Hz, three receivers) the steps walked the
+    offsets out to 6 s, where their windows leave the track and its
+    information turns singular.  Otherwise the offsets stay where they were
+    and the track is solved for them; their sigma then says that the data do
+    not fix them.
+
+    Returns
+    -------
+    problem : Problem
+        Laid out at the offsets kept (still free).
+    x : ndarray
+    """
+    cfg = problem.config
+    sol = levenberg_marquardt(problem, x, max_iterations=cfg.max_iterations)
+    out = sol.problem_of(problem)
+    bound = max(cfg.clock_search_s, cfg.clock_prior_std_s) + cfg.clock_search_step_s
+    if np.all(np.abs(out.clocks[problem.free_receivers]) <= bound):
+        return out, sol.x
+    held = replace(problem, clock_free=None, clock_interp=problem.clock_free)
+    return problem, levenberg_marquardt(held, x, max_iterations=cfg.max_iterations).x
 
 
 def _measurements(problem: Problem) -> DopplerMeasurements:
