@@ -92,6 +92,7 @@ def clock_section(todo, args, figures):
     rows = {"baseline": [], "offsets_estimated": [], "true_estimated": []}
     offset_err, offset_sigma, observable, unobservable, worst = [], [], 0, 0, []
     shifted = []  # (error, sigma) of every offset estimated from shifted stamps, s
+    trusted = []  # per run with shifted stamps: trustworthy, and p90 over twice the true clocks' + 0.1 m
     times = {k: [] for k in rows}
     for flight, site, seed, dur in todo:
         s, meas, truth = simulate(flight, site, seed, args.noise_hz)
@@ -115,6 +116,8 @@ def clock_section(todo, args, figures):
             if out is None or key == "baseline":
                 continue
             truth_off = offsets if key == "offsets_estimated" else np.zeros(n_rx)
+            if key == "offsets_estimated":
+                est_trust = out[0].trust(cfg)[0]
             clock = out[0].clock
             for j, rid in enumerate(s.receiver_ids[1:], start=1):
                 if rid in clock.estimates_s:
@@ -138,6 +141,9 @@ def clock_section(todo, args, figures):
                         else:
                             unobservable += 1
         b, o = rows["baseline"][-1], rows["offsets_estimated"][-1]
+        if b is not None and o is not None:
+            trusted.append((bool(est_trust), error_quantile_m(o, 0.9) > 2 * error_quantile_m(b, 0.9) + 0.1))
+            detail.append(f"trusted {est_trust}")
         print(f"[clock] {flight}/{site}/{seed} ({dur:.0f} s): p90 true clocks "
               f"{error_quantile_m(b, 0.9) if b is not None else float('nan'):.3f} m, offsets estimated "
               f"{error_quantile_m(o, 0.9) if o is not None else float('nan'):.3f} m; offsets "
@@ -165,6 +171,10 @@ def clock_section(todo, args, figures):
         sel = es[:, 1] <= cut
         fig[f"offsets_{name}"] = int(sel.sum())
         fig[f"offsets_{name}_within_10ms"] = float(np.mean(np.abs(es[sel, 0]) <= WITHIN_S)) if sel.any() else None
+    tw = np.array(trusted, dtype=bool).reshape(-1, 2)
+    fig["offsets_estimated_trusted"] = int(tw[:, 0].sum())
+    fig["offsets_estimated_wrong"] = int(tw[:, 1].sum())
+    fig["offsets_estimated_trusted_but_wrong"] = int((tw[:, 0] & tw[:, 1]).sum())
     fig["shifted_abs_error_over_sigma_below_3"] = float(np.mean(np.abs(es[:, 0]) < 3 * es[:, 1])) if len(es) else None
     figures["clock"] = fig
     print(f"[clock] {len(ok)} of {len(todo)} runs tracked in all three rows: pooled p90 true clocks "
@@ -178,6 +188,9 @@ def clock_section(todo, args, figures):
           f"{fig['shifted_abs_error_over_sigma_below_3']}; sigma <= 10 ms: {fig['offsets_sigma_le_10ms']} "
           f"(within 10 ms: {fig['offsets_sigma_le_10ms_within_10ms']}); sigma <= 3.3 ms: "
           f"{fig['offsets_sigma_le_3p3ms']} (within 10 ms: {fig['offsets_sigma_le_3p3ms_within_10ms']})")
+    print(f"[clock] offsets estimated: {fig['offsets_estimated_trusted']} of {len(tw)} runs trusted; "
+          f"{fig['offsets_estimated_wrong']} wrong (p90 > 2x true clocks' + 0.1 m), "
+          f"{fig['offsets_estimated_trusted_but_wrong']} of them trusted")
     print(f"[clock] median batch CPU time: " + ", ".join(f"{k} {v:.2f} s" for k, v in fig["median_time_s"].items()))
 
 
