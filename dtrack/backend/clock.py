@@ -44,6 +44,9 @@ to about 1 s").
    scan's minimum lies more than :data:`RECHECK_STEPS` scan steps from the
    estimate, the joint solve starts again from it, and the result is kept
    when its cost (with the offsets' prior) is lower; then step 3 again.
+   A minimum at the scan's edge is none (a flat profile: at 1 Hz on three
+   receivers such starts were kept and ended 1.3 s off), and no start puts
+   an offset beyond the scanned range.
    The reference is scanned too: all the others off by one shift together
    (each alone then scans right) is its offset, tried as the others shifted
    back by it on a track relabelled as much later.
@@ -284,7 +287,9 @@ def recheck_offsets(site: Site, problem: Problem, x, estimate: ClockEstimate, ca
             continue
         start = float(offsets[int(np.nanargmin(scan))])
         now = float(problem.clocks[r])
-        if abs(start - now) <= RECHECK_STEPS * cfg.clock_search_step_s:
+        if (abs(start - now) <= RECHECK_STEPS * cfg.clock_search_step_s
+                or abs(start) > cfg.clock_search_s - 0.5 * cfg.clock_search_step_s):
+            # near the estimate, or at the scan's edge: no minimum there (a flat profile)
             continue
         clock = problem.clocks.copy()
         shifted = problem
@@ -296,6 +301,8 @@ def recheck_offsets(site: Site, problem: Problem, x, estimate: ClockEstimate, ca
             clock[free] -= start
             g = problem.grid
             shifted = replace(problem, grid=StateGrid(g.t0_s + start, g.step_s, g.n))
+        if np.any(np.abs(clock[free]) > _bound_s(cfg)):
+            continue
         trial, x0 = _relaid(site, _measurements(problem), shifted, x, clock, free)
         if calibration is not None:
             trial = apply_calibration(trial.with_vertical(x0), calibration)
@@ -367,11 +374,15 @@ def joint_solve(problem: Problem, x):
     cfg = problem.config
     sol = levenberg_marquardt(problem, x, max_iterations=cfg.max_iterations)
     out = sol.problem_of(problem)
-    bound = max(cfg.clock_search_s, cfg.clock_prior_std_s) + cfg.clock_search_step_s
-    if np.all(np.abs(out.clocks[problem.free_receivers]) <= bound):
+    if np.all(np.abs(out.clocks[problem.free_receivers]) <= _bound_s(cfg)):
         return out, sol.x
     held = replace(problem, clock_free=None, clock_interp=problem.clock_free)
     return problem, levenberg_marquardt(held, x, max_iterations=cfg.max_iterations).x
+
+
+def _bound_s(config) -> float:
+    """The largest offset a solve may reach: the scanned range (or the prior's std) and a step, s."""
+    return max(config.clock_search_s, config.clock_prior_std_s) + config.clock_search_step_s
 
 
 def _measurements(problem: Problem) -> DopplerMeasurements:
