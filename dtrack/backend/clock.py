@@ -63,11 +63,13 @@ to about 1 s").
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from dtrack.backend.batch import levenberg_marquardt
+from dtrack.backend.batch import (BatchResult, Solution, levenberg_marquardt, marginal_covariances,
+                                  profile_information)
 from dtrack.backend.calibration import apply as apply_calibration
 from dtrack.backend.graph import Problem, build_problem
 from dtrack.backend.models import StateGrid, layout_windows, predict_doppler
@@ -378,6 +380,20 @@ def joint_solve(problem: Problem, x):
         return out, sol.x
     held = replace(problem, clock_free=None, clock_interp=problem.clock_free)
     return problem, levenberg_marquardt(held, x, max_iterations=cfg.max_iterations).x
+
+
+def solve_batch_bounded(problem: Problem, x) -> BatchResult:
+    """:func:`dtrack.backend.batch.solve_batch` with free offsets, the solve being
+    :func:`joint_solve` (offsets kept within the scanned range): the final solve
+    and covariances of :func:`dtrack.backend.tracker.reject_outliers`."""
+    cfg = problem.config
+    t0 = time.perf_counter()
+    pr, xs = joint_solve(problem, x)
+    sol = Solution(xs, pr.cost(xs), problem.cost(x), 0, True, pr.clocks.copy())
+    t1 = time.perf_counter()
+    info = profile_information(pr, xs, max_iterations=cfg.max_iterations)
+    cov, clock_cov = marginal_covariances(pr, xs, with_clock=True, clock_information=info)
+    return BatchResult(sol, cov, t1 - t0, time.perf_counter() - t1, clock_cov)
 
 
 def _bound_s(config) -> float:

@@ -50,7 +50,7 @@ from scipy import stats
 from dtrack.backend.banded import single_threaded_blas
 from dtrack.backend.batch import BatchResult, Solution, solve_batch
 from dtrack.backend.clock import (ClockEstimate, calibrate_with_clocks, clock_report, estimate_clock_offsets,
-                                  recheck_offsets)
+                                  recheck_offsets, solve_batch_bounded)
 from dtrack.backend.calibration import MIN_DOF, MISFIT_OVERLAP_FACTOR, Calibration, calibrate
 from dtrack.backend.calibration import apply as apply_calibration
 from dtrack.backend.config import BackendConfig
@@ -340,7 +340,8 @@ def reject_outliers(site: Site, measurements: DopplerMeasurements, problem: Prob
     config = resolve_noise(config, capture=False)
 
     def solved(pr):
-        res = solve_batch(pr, x, max_iterations=config.max_iterations)
+        # free offsets: kept within the scanned range (clock.joint_solve)
+        res = solve_batch_bounded(pr, x) if pr.n_clock else solve_batch(pr, x, max_iterations=config.max_iterations)
         return res.solution.problem_of(pr), res
 
     err, _ = problem.doppler_residuals(x)
