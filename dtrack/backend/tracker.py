@@ -376,7 +376,10 @@ def _with_clocks(site: Site, measurements: DopplerMeasurements, problem: Problem
     estimates and the offsets are re-solved with its weights, in turn
     (:func:`~dtrack.backend.clock.calibrate_with_clocks`): the leverages
     assume that each Doppler reaches only the states around its window, and a
-    free offset reaches every Doppler of its receiver.
+    free offset reaches every Doppler of its receiver; then each offset is
+    rechecked against the other receivers' track
+    (:func:`~dtrack.backend.clock.recheck_offsets`), and calibrated again when
+    one moved.
 
     Returns
     -------
