@@ -75,13 +75,15 @@ def simulate(flight, site, seed, noise_hz, **sim):
 
 
 def track(site, meas, truth, config):
-    t0 = time.perf_counter()
+    """(result, errors) or None, and the CPU seconds of this process (the wall clock of a
+    shared machine runs several times its CPU time)."""
+    t0 = time.process_time()
     try:
         result = track_measurements(site, meas, config)
     except Exception as exc:  # noqa: BLE001 - counted, printed
         print(f"  ({type(exc).__name__}: {exc})", flush=True)
-        return None, time.perf_counter() - t0
-    elapsed = time.perf_counter() - t0
+        return None, time.process_time() - t0
+    elapsed = time.process_time() - t0
     _, err = position_errors_m(result.track, truth)
     return (result, err), elapsed
 
@@ -89,6 +91,8 @@ def track(site, meas, truth, config):
 def clock_section(todo, args, figures):
     rows = {"baseline": [], "offsets_estimated": [], "true_estimated": []}
     offset_err, offset_sigma, observable, unobservable, worst = [], [], 0, 0, []
+    shifted = []  # (error, sigma) of every offset estimated from shifted stamps, s
+    trusted = []  # per run with shifted stamps: trustworthy, and p90 over twice the true clocks' + 0.1 m
     times = {k: [] for k in rows}
     for flight, site, seed, dur in todo:
         s, meas, truth = simulate(flight, site, seed, args.noise_hz)
@@ -96,16 +100,24 @@ def clock_section(todo, args, figures):
         draw = np.random.default_rng([seed, 11])
         offsets = np.r_[0.0, draw.uniform(-args.max_offset_s, args.max_offset_s, n_rx - 1)]
         s2, meas_off, _ = simulate(flight, site, seed, args.noise_hz, clock_offsets_s=tuple(offsets))
-        plain = BackendConfig(mode="batch", noise_hz=args.noise_hz)
-        est = BackendConfig(mode="batch", noise_hz=args.noise_hz, estimate_clock_offsets=True)
+        # the tracker is told the noise, or (--unknown-noise) estimates it
+        told = {} if args.unknown_noise else {"noise_hz": args.noise_hz}
+        plain = BackendConfig(mode="batch", **told)
+        est = BackendConfig(mode="batch", estimate_clock_offsets=True, **told)
+        detail = []
         for key, m, cfg in (("baseline", meas, plain), ("offsets_estimated", meas_off, est),
                             ("true_estimated", meas, est)):
+            if key not in args.rows:
+                rows[key].append(None)
+                continue
             out, el = track(s, m, truth, cfg)
             times[key].append(el)
             rows[key].append(out[1] if out else None)
             if out is None or key == "baseline":
                 continue
             truth_off = offsets if key == "offsets_estimated" else np.zeros(n_rx)
+            if key == "offsets_estimated":
+                est_trust = out[0].trust(cfg)[0]
             clock = out[0].clock
             for j, rid in enumerate(s.receiver_ids[1:], start=1):
                 if rid in clock.estimates_s:
@@ -114,18 +126,34 @@ def clock_section(todo, args, figures):
                     sigma = clock.sigmas_s.get(rid)
                     offset_sigma.append(np.inf if sigma is None else sigma)  # None: no finite sigma
                     if key == "offsets_estimated":
+                        shifted.append((e, offset_sigma[-1]))
+                        detail.append(f"{rid} {1e3 * e:+.1f} ms (sigma {1e3 * offset_sigma[-1]:.1f}, scan "
+                                      f"{1e3 * clock.scan_s.get(rid, np.nan):.0f}, "
+                                      f"{'obs' if rid in clock.offsets_s else 'unobs'}"
+                                      + ("" if rid not in clock.rechecks else
+                                         ", recheck {:.0f} -> {:.0f} ms {}".format(
+                                             1e3 * clock.rechecks[rid][0], 1e3 * clock.rechecks[rid][1],
+                                             "kept" if clock.rechecks[rid][2] else "not kept"))
+                                      + ")")
                         if rid in clock.offsets_s:
                             observable += 1
                             worst.append((abs(e), f"{flight}/{site}/{seed}/{rid}", clock.sigmas_s[rid]))
                         else:
                             unobservable += 1
         b, o = rows["baseline"][-1], rows["offsets_estimated"][-1]
+        if b is not None and o is not None:
+            trusted.append((bool(est_trust), error_quantile_m(o, 0.9) > 2 * error_quantile_m(b, 0.9) + 0.1))
+            detail.append(f"trusted {est_trust}")
         print(f"[clock] {flight}/{site}/{seed} ({dur:.0f} s): p90 true clocks "
               f"{error_quantile_m(b, 0.9) if b is not None else float('nan'):.3f} m, offsets estimated "
               f"{error_quantile_m(o, 0.9) if o is not None else float('nan'):.3f} m; offsets "
-              f"{np.round(1e3 * offsets[1:]).astype(int).tolist()} ms", flush=True)
-    ok = [i for i in range(len(todo)) if all(rows[k][i] is not None for k in rows)]
+              f"{np.round(1e3 * offsets[1:]).astype(int).tolist()} ms; errors " + ", ".join(detail), flush=True)
+    ok = [i for i in range(len(todo)) if all(rows[k][i] is not None for k in rows if k in args.rows)]
+    for k in list(rows):
+        if k not in args.rows:
+            del rows[k]
     p90 = {k: error_quantile_m(np.concatenate([rows[k][i] for i in ok]), 0.9) for k in rows}
+    p90.setdefault("true_estimated", float("nan"))
     within = float(np.mean([w[0] <= WITHIN_S for w in worst])) if worst else float("nan")
     z = np.abs(np.array(offset_err)) / np.array(offset_sigma)
     worst.sort(reverse=True)
@@ -137,7 +165,17 @@ def clock_section(todo, args, figures):
            "abs_error_over_sigma_below_3": float(np.mean(z < 3)) if len(z) else float("nan"),
            "worst_observable": [{"abs_error_ms": 1e3 * w[0], "case": w[1], "sigma_ms": 1e3 * w[2]}
                                 for w in worst[:5]],
-           "median_time_s": {k: float(np.median(v)) for k, v in times.items()}}
+           "median_time_s": {k: float(np.median(v)) for k, v in times.items() if v}}
+    es = np.array(shifted).reshape(-1, 2)
+    for name, cut in (("sigma_le_10ms", 0.010), ("sigma_le_3p3ms", 0.010 / 3)):
+        sel = es[:, 1] <= cut
+        fig[f"offsets_{name}"] = int(sel.sum())
+        fig[f"offsets_{name}_within_10ms"] = float(np.mean(np.abs(es[sel, 0]) <= WITHIN_S)) if sel.any() else None
+    tw = np.array(trusted, dtype=bool).reshape(-1, 2)
+    fig["offsets_estimated_trusted"] = int(tw[:, 0].sum())
+    fig["offsets_estimated_wrong"] = int(tw[:, 1].sum())
+    fig["offsets_estimated_trusted_but_wrong"] = int((tw[:, 0] & tw[:, 1]).sum())
+    fig["shifted_abs_error_over_sigma_below_3"] = float(np.mean(np.abs(es[:, 0]) < 3 * es[:, 1])) if len(es) else None
     figures["clock"] = fig
     print(f"[clock] {len(ok)} of {len(todo)} runs tracked in all three rows: pooled p90 true clocks "
           f"{p90['baseline']:.3f} m, offsets (up to +-{args.max_offset_s:g} s) estimated "
@@ -146,7 +184,14 @@ def clock_section(todo, args, figures):
     print(f"[clock] offsets reported observable {observable}, within 10 ms {100 * within:.0f} %; unobservable "
           f"{unobservable}; |error|/sigma < 3 for {100 * fig['abs_error_over_sigma_below_3']:.0f} % of "
           f"{len(z)} estimates; worst observable {fig['worst_observable'][:3]}")
-    print(f"[clock] median batch time: " + ", ".join(f"{k} {v:.2f} s" for k, v in fig["median_time_s"].items()))
+    print(f"[clock] offsets from shifted stamps: {len(es)}; |error| < 3 sigma for "
+          f"{fig['shifted_abs_error_over_sigma_below_3']}; sigma <= 10 ms: {fig['offsets_sigma_le_10ms']} "
+          f"(within 10 ms: {fig['offsets_sigma_le_10ms_within_10ms']}); sigma <= 3.3 ms: "
+          f"{fig['offsets_sigma_le_3p3ms']} (within 10 ms: {fig['offsets_sigma_le_3p3ms_within_10ms']})")
+    print(f"[clock] offsets estimated: {fig['offsets_estimated_trusted']} of {len(tw)} runs trusted; "
+          f"{fig['offsets_estimated_wrong']} wrong (p90 > 2x true clocks' + 0.1 m), "
+          f"{fig['offsets_estimated_trusted_but_wrong']} of them trusted")
+    print(f"[clock] median batch CPU time: " + ", ".join(f"{k} {v:.2f} s" for k, v in fig["median_time_s"].items()))
 
 
 def grid_section(todo, args, figures):
@@ -196,6 +241,10 @@ def main(argv=None):
     p.add_argument("--max-offset-s", type=float, default=1.0)
     p.add_argument("--sections", default="clock,grid")
     p.add_argument("--limit", type=int, default=0, help="at most this many cases (0: all)")
+    p.add_argument("--unknown-noise", action="store_true",
+                   help="the tracker is not told the noise (it estimates it); --noise-hz is the simulator's")
+    p.add_argument("--rows", default="baseline,offsets_estimated,true_estimated",
+                   help="clock section: which rows to run (baseline and offsets_estimated at least)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     t0 = time.perf_counter()

@@ -3,11 +3,14 @@
 The truth is the simulator's (independent of the tracker): stamps shifted by
 a known clock offset, windows on per-receiver grid phases."""
 
+from dataclasses import replace
+
 import gtsam
 import numpy as np
 import pytest
 
 from dtrack.backend.batch import levenberg_marquardt, marginal_covariances
+from dtrack.backend.clock import ClockEstimate, recheck_offsets
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.graph import build_problem
 from dtrack.backend.models import infer_step_s
@@ -64,30 +67,68 @@ def test_clocked_linearisation_equals_gtsam_and_marginals_the_dense_inverse():
     np.testing.assert_allclose(clock_cov, full[-2:, -2:], rtol=1e-6)
 
 
-def test_an_offset_of_0_3_s_is_recovered_within_10_ms():
+def test_an_offset_of_0_3_s_is_recovered_with_an_honest_sigma_and_the_noise_unknown():
     """A receiver whose clock runs 0.3 s ahead, on a curving four-receiver flight at
-    0.05 Hz (a strong echo): the coarse scan and the joint solve find it within 10 ms and call it
-    observable; the track stays as good as with true clocks."""
+    0.05 Hz (a strong echo) that the tracker is not told: the coarse scan, the joint
+    solve and the calibration with the offsets on find the offset within 3 of its
+    sigmas (under 10 ms), the other offsets within 3 of theirs; an offset reported
+    observable lies within 10 ms; the noise is estimated to 20 %; the track stays as
+    good as with true clocks."""
     offsets = (0.0, 0.3, 0.0, 0.0)
     site, flight, meas = _case("U", "four-receivers", 3, noise_hz=0.05, clock_offsets_s=offsets)
     meas = _first(meas, 14.0)
-    cfg = BackendConfig(mode="batch", noise_hz=0.05, estimate_clock_offsets=True, clock_search_s=0.5)
+    cfg = BackendConfig(mode="batch", estimate_clock_offsets=True, clock_search_s=0.5)
     result = track_measurements(site, meas, cfg)
     clock = result.clock
-    assert "rx2" in clock.offsets_s, clock.unobservable
-    assert abs(clock.offsets_s["rx2"] - 0.3) < 0.010
     assert clock.offsets_s["rx1"] == 0.0
-    for rid in ("rx3", "rx4"):
+    for rid, true_s in zip(("rx2", "rx3", "rx4"), offsets[1:]):
+        sigma = clock.sigmas_s[rid]
+        assert abs(clock.estimates_s[rid] - true_s) < 3 * sigma, (rid, clock.estimates_s[rid], sigma)
+        assert (rid in clock.offsets_s) == (sigma <= cfg.clock_max_sigma_s)
         if rid in clock.offsets_s:
-            assert abs(clock.offsets_s[rid]) < 0.010
+            assert abs(clock.offsets_s[rid] - true_s) < 0.010
+    assert clock.sigmas_s["rx2"] < 0.010
+    calib = result.calibration
+    assert calib.estimated_noise
+    np.testing.assert_allclose(calib.noise_hz, 0.05, rtol=0.2)
     truth = truth_of(flight, 0.05, planar=False)
     _, err = position_errors_m(result.track, truth)
     _, _, true_meas = _case("U", "four-receivers", 3, noise_hz=0.05)
-    base = track_measurements(site, _first(true_meas, 14.0), BackendConfig(mode="batch", noise_hz=0.05))
+    base = track_measurements(site, _first(true_meas, 14.0), BackendConfig(mode="batch"))
     _, err0 = position_errors_m(base.track, truth)
     assert error_quantile_m(err, 0.9) < 1.2 * error_quantile_m(err0, 0.9) + 0.02
     summary = clock.summary()
-    assert summary["clock_offsets_s"]["rx2"] == pytest.approx(0.3, abs=0.010)
+    assert set(summary["clock_offsets_s"]) | set(summary["clock_offsets_unobservable"]) == {"rx1", "rx2", "rx3", "rx4"}
+
+
+def test_recheck_finds_an_offset_the_joint_solve_started_0_25_s_from():
+    """rx2's clock runs 0.3 s ahead; the track is solved with it held at 0.55 s (a
+    wrong basin: a quarter of a second away, its track bent towards it).  The recheck
+    scans rx2 against the track of the other three receivers, starts a joint solve
+    from that scan's minimum, keeps it for its lower cost, and ends in the minimum
+    that a joint solve from the true offsets and the true track reaches."""
+    truth_s = 0.3
+    site, flight, meas = _case("U", "four-receivers", 3, noise_hz=0.05, clock_offsets_s=(0.0, truth_s, 0.0, 0.0))
+    meas = _first(meas, 10.0)
+    cfg = BackendConfig(mode="batch", noise_hz=0.05, estimate_clock_offsets=True)
+    free = [False, True, True, True]
+    pr = build_problem(site, meas, cfg, clock_s=np.array([0.0, truth_s + 0.25, 0.0, 0.0]), clock_free=free)
+    t = pr.grid.t_s
+    x0 = np.column_stack([flight.position_at(t)[:, :2], flight.velocity_at(t)[:, :2]])
+    held = replace(pr, clock_free=None, clock_interp=pr.clock_free)
+    x = levenberg_marquardt(held, x0).x
+    est = ClockEstimate("rx1")
+    pr2, x2, moved = recheck_offsets(site, pr, x, est)
+    assert moved
+    before, start, kept = est.rechecks["rx2"]
+    assert before == pytest.approx(truth_s + 0.25) and kept
+    assert abs(start - truth_s) < 0.05  # the scan against the others' track
+    assert pr2.cost(x2) < pr.cost(x)
+    right = build_problem(site, meas, cfg, clock_s=np.array([0.0, truth_s, 0.0, 0.0]), clock_free=free)
+    t = right.grid.t_s
+    sol = levenberg_marquardt(right, np.column_stack([flight.position_at(t)[:, :2], flight.velocity_at(t)[:, :2]]))
+    np.testing.assert_allclose(pr2.clocks, sol.clock_s, atol=0.001)
+    assert pr2.cost(x2) == pytest.approx(sol.cost, rel=1e-3)
 
 
 def test_a_short_flight_reports_its_offsets_as_unobservable():
@@ -146,5 +187,6 @@ def test_clock_estimation_is_declared_and_off_by_default():
     cfg = BackendConfig()
     assert cfg.estimate_clock_offsets is False
     assert cfg.clock_prior_std_s == 1.0
+    assert 3 * cfg.clock_max_sigma_s == pytest.approx(0.010)  # reported: within 10 ms at 3 sigma
     with pytest.raises(Exception, match="clock_prior_std_s"):
         BackendConfig(clock_prior_std_s=0.0)

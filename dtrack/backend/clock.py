@@ -29,7 +29,28 @@ to about 1 s").
 2. The joint minimum of the track and the offsets
    (:func:`dtrack.backend.batch.levenberg_marquardt`: Newton steps on the
    offsets' profile cost, the track re-solved at each).
-3. Observability: the offsets' covariance is the inverse of their profile
+3. Calibration with the offsets on (:func:`calibrate_with_clocks`): the
+   noise per receiver, its correlation, ``q`` and the vertical motion
+   (:func:`dtrack.backend.calibration.calibrate`) with the offsets held at
+   their estimates (their windows interpolated as in the joint solve), then
+   the joint solve again with the calibrated weights, until the offsets
+   settle.  Holding them costs the variance components ``n_clock`` of
+   thousands of degrees of freedom, and keeps the leverages banded.
+4. Recheck (:func:`recheck_offsets`): the scan of step 1 reads each offset
+   against a track that its own receiver bent, and beyond about 0.5 s it
+   often started the joint solve in a wrong basin.  With the calibrated
+   track, each receiver is scanned again against the track of the other
+   receivers alone (its own Dopplers left out, offsets held); where that
+   scan's minimum lies more than :data:`RECHECK_STEPS` scan steps from the
+   estimate, the joint solve starts again from it, and the result is kept
+   when its cost (with the offsets' prior) is lower; then step 3 again.
+   A minimum at the scan's edge is none (a flat profile: at 1 Hz on three
+   receivers such starts were kept and ended 1.3 s off), and no start puts
+   an offset beyond the scanned range.
+   The reference is scanned too: all the others off by one shift together
+   (each alone then scans right) is its offset, tried as the others shifted
+   back by it on a track relabelled as much later.
+5. Observability: the offsets' covariance is the inverse of their profile
    information (:func:`dtrack.backend.batch.profile_information`: the exact
    Hessian of the cost with the track re-solved, by differences; the
    Gauss-Newton Schur complement was up to sevenfold overconfident), so it
@@ -42,11 +63,14 @@ to about 1 s").
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import time
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from dtrack.backend.batch import levenberg_marquardt
+from dtrack.backend.batch import (BatchResult, Solution, levenberg_marquardt, marginal_covariances,
+                                  profile_information)
+from dtrack.backend.calibration import apply as apply_calibration
 from dtrack.backend.graph import Problem, build_problem
 from dtrack.backend.models import StateGrid, layout_windows, predict_doppler
 from dtrack.io.site import Site
@@ -54,6 +78,11 @@ from dtrack.types import DopplerMeasurements
 
 #: Rounds of scan and re-solve at most (each round usually settles one receiver).
 SCAN_ROUNDS = 6
+#: Rounds of calibration (offsets held) and joint re-solve (offsets free) at most.
+CALIBRATION_ROUNDS = 3
+#: A recheck scan whose minimum is further than this many scan steps from an
+#: offset's estimate starts a joint solve from it (:func:`recheck_offsets`).
+RECHECK_STEPS = 3
 
 
 @dataclass
@@ -81,6 +110,9 @@ class ClockEstimate:
     unobservable: dict = field(default_factory=dict)
     scan_s: dict = field(default_factory=dict)
     estimates_s: dict = field(default_factory=dict)
+    #: Recheck scans that started a joint solve elsewhere: receiver id to
+    #: (estimate before, start, whether the solve from it was kept), s.
+    rechecks: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
         """The summary.json entries (contract 1.1: ``clock_offsets_s``)."""
@@ -206,11 +238,173 @@ def estimate_clock_offsets(site: Site, measurements: DopplerMeasurements, proble
             problem, x = _relaid(site, measurements, problem, x, clock, None)
             x = levenberg_marquardt(problem, x, max_iterations=cfg.max_iterations).x
     problem, x = _relaid(site, measurements, problem, x, clock, free)
-    sol = levenberg_marquardt(problem, x, max_iterations=cfg.max_iterations)
-    problem, x = sol.problem_of(problem), sol.x
+    problem, x = joint_solve(problem, x)
     for r in np.flatnonzero(free):
         est.estimates_s[ids[r]] = float(problem.clocks[r])
     return problem, x, est
+
+
+def recheck_offsets(site: Site, problem: Problem, x, estimate: ClockEstimate, calibration=None):
+    """Each free offset scanned against the track of the other receivers (module doc, 4).
+
+    Parameters
+    ----------
+    site : Site
+    problem : Problem
+        With free offsets, at the joint solution ``x`` (calibrated).
+    x : ndarray, shape (n, 2 d)
+    estimate : ClockEstimate
+        Its ``rechecks`` record each solve started elsewhere.
+    calibration : Calibration, optional
+        ``problem``'s (:func:`calibrate_with_clocks`): a solve started elsewhere
+        is on the grid of its own corrected instants, with these weights.
+
+    Returns
+    -------
+    problem, x
+        The lowest-cost joint solution found (``problem`` laid out at its offsets).
+    moved : bool
+        Whether it is another than the one given.
+    """
+    cfg = problem.config
+    if cfg.clock_search_s <= 0:
+        return problem, x, False
+    ids = problem.site.receiver_ids
+    free = problem.clock_free
+    cost = problem.cost(x)
+    moved = False
+    have = np.bincount(problem.receiver_index, minlength=len(ids)) > 0
+    # the reference too: its offset is 0 by definition, but the others can all be off by
+    # one shift together (each alone then scans right), which is the reference's
+    refs = [int(g) for g in np.flatnonzero(have & ~free)][:1]
+    for r in [*problem.free_receivers, *refs]:
+        # offsets held (on the grid of the last solution kept)
+        held = replace(problem, clock_free=None, clock_interp=free)
+        others = held.select(problem.receiver_index != r)
+        if others.n_measurements == 0:
+            continue
+        x_r = levenberg_marquardt(others, x, max_iterations=cfg.max_iterations).x
+        offsets, scan = scan_offset(problem, x_r, int(r), cfg.clock_search_s, cfg.clock_search_step_s)
+        if np.all(np.isnan(scan)):
+            continue
+        start = float(offsets[int(np.nanargmin(scan))])
+        now = float(problem.clocks[r])
+        if (abs(start - now) <= RECHECK_STEPS * cfg.clock_search_step_s
+                or abs(start) > cfg.clock_search_s - 0.5 * cfg.clock_search_step_s):
+            # near the estimate, or at the scan's edge: no minimum there (a flat profile)
+            continue
+        clock = problem.clocks.copy()
+        shifted = problem
+        if free[r]:
+            clock[r] = start
+        else:
+            # the reference at ``start`` is the others at ``d - start`` on a track
+            # ``start`` later: the track's instants relabelled, no state moved
+            clock[free] -= start
+            g = problem.grid
+            shifted = replace(problem, grid=StateGrid(g.t0_s + start, g.step_s, g.n))
+        if np.any(np.abs(clock[free]) > _bound_s(cfg)):
+            continue
+        trial, x0 = _relaid(site, _measurements(problem), shifted, x, clock, free)
+        if calibration is not None:
+            trial = apply_calibration(trial.with_vertical(x0), calibration)
+        trial, x_t = joint_solve(trial, x0)
+        c_t = trial.cost(x_t)
+        kept = bool(c_t < cost)
+        estimate.rechecks[ids[r]] = (now, start, kept)
+        if kept:
+            problem, x, cost, moved = trial, x_t, c_t, True
+    return problem, x, moved
+
+
+def calibrate_with_clocks(problem: Problem, x, calibrate_fn, start=None):
+    """Noise, motion and vertical motion from the data with the offsets on (module doc, 3).
+
+    Parameters
+    ----------
+    problem : Problem
+        With free offsets, at the joint solution ``x``.
+    x : ndarray, shape (n, 2 d)
+    calibrate_fn : callable
+        ``calibrate_fn(problem, x, start) -> (problem, x, calibration)`` on a
+        problem without free offsets (:func:`dtrack.backend.tracker.calibration_step`);
+        ``start`` is the previous round's calibration or None.
+    start : Calibration, optional
+        The first round's starting values.
+
+    Returns
+    -------
+    problem : Problem
+        With the calibrated sigmas and ``q``, the offsets free and laid out at
+        their estimates.
+    x : ndarray
+        The joint solution with them.
+    calibration : Calibration
+        The last round's.
+    """
+    free = problem.clock_free
+    tolerance = problem.config.clock_search_step_s / 10
+    calib = start
+    for _ in range(CALIBRATION_ROUNDS):
+        # offsets held, windows interpolated as when they are free (one model)
+        held = replace(problem, clock_free=None, clock_interp=free)
+        pr, x, calib = calibrate_fn(held, x, calib)
+        before = problem.clocks[free]
+        problem = replace(pr, clock_free=free, clock_interp=None)
+        problem, x = joint_solve(problem, x)
+        if np.max(np.abs(problem.clocks[free] - before), initial=0.0) < tolerance:
+            break
+    return problem, x, calib
+
+
+def joint_solve(problem: Problem, x):
+    """The joint minimum of the track and the free offsets from ``x``
+    (:func:`dtrack.backend.batch.levenberg_marquardt`), kept only while every
+    offset stays within the scanned ``-+clock_search_s`` (and a scan step):
+    where the profile is flat (1 Hz, three receivers) the steps walked the
+    offsets out to 6 s, where their windows leave the track and its
+    information turns singular.  Otherwise the offsets stay where they were
+    and the track is solved for them; their sigma then says that the data do
+    not fix them.
+
+    Returns
+    -------
+    problem : Problem
+        Laid out at the offsets kept (still free).
+    x : ndarray
+    """
+    cfg = problem.config
+    sol = levenberg_marquardt(problem, x, max_iterations=cfg.max_iterations)
+    out = sol.problem_of(problem)
+    if np.all(np.abs(out.clocks[problem.free_receivers]) <= _bound_s(cfg)):
+        return out, sol.x
+    held = replace(problem, clock_free=None, clock_interp=problem.clock_free)
+    return problem, levenberg_marquardt(held, x, max_iterations=cfg.max_iterations).x
+
+
+def solve_batch_bounded(problem: Problem, x) -> BatchResult:
+    """:func:`dtrack.backend.batch.solve_batch` with free offsets, the solve being
+    :func:`joint_solve` (offsets kept within the scanned range): the final solve
+    and covariances of :func:`dtrack.backend.tracker.reject_outliers`."""
+    cfg = problem.config
+    t0 = time.perf_counter()
+    pr, xs = joint_solve(problem, x)
+    sol = Solution(xs, pr.cost(xs), problem.cost(x), 0, True, pr.clocks.copy())
+    t1 = time.perf_counter()
+    info = profile_information(pr, xs, max_iterations=cfg.max_iterations)
+    cov, clock_cov = marginal_covariances(pr, xs, with_clock=True, clock_information=info)
+    return BatchResult(sol, cov, t1 - t0, time.perf_counter() - t1, clock_cov)
+
+
+def _bound_s(config) -> float:
+    """The largest offset a solve may reach: the scanned range (or the prior's std) and a step, s."""
+    return max(config.clock_search_s, config.clock_prior_std_s) + config.clock_search_step_s
+
+
+def _measurements(problem: Problem) -> DopplerMeasurements:
+    """The Dopplers of ``problem``, stamps as received."""
+    return DopplerMeasurements(problem.t_s, np.asarray(problem.site.receiver_ids)[problem.receiver_index],
+                               problem.doppler_hz)
 
 
 def _relaid(site, measurements, problem, x, clock, free):
@@ -244,8 +438,8 @@ def clock_report(estimate: ClockEstimate, problem: Problem, clock_covariance) ->
             est.unobservable[rid] = (f"the cost does not curve up around the offset on {span:.1f} s of data "
                                      "(a flat or bumpy profile): the data do not fix it")
         elif sigma > cfg.clock_max_sigma_s:
-            est.unobservable[rid] = (f"sigma {1e3 * sigma:.0f} ms > clock_max_sigma_s = "
-                                     f"{1e3 * cfg.clock_max_sigma_s:g} ms on {span:.1f} s of data: the "
+            est.unobservable[rid] = (f"sigma {1e3 * sigma:.1f} ms > clock_max_sigma_s = "
+                                     f"{1e3 * cfg.clock_max_sigma_s:.1f} ms on {span:.1f} s of data: the "
                                      "Dopplers change too little (a straight or short flight, few receivers) "
                                      "to fix the offset")
         else:
