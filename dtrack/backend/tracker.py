@@ -147,6 +147,8 @@ class TrackerResult:
         track leaves the initialiser's region by more than the region prior
         allows at the integrity risk (penalty above ``ln(1/risk)``); fewer than
         ``min_trust_span_s`` seconds of data (too short a capture);
+        an end of the track that rests on no redundant Doppler
+        (:meth:`_unchecked_ends`);
         a receiver whose estimated noise the data cannot tell from a misfit
         (:meth:`_calibration_doubts`).
         """
@@ -187,11 +189,38 @@ class TrackerResult:
                 where = f"segment {i}: " if self.segments else ""
                 why.append(f"{where}the track leaves the region the receivers cover by up to {e:.0f} m "
                            "(its prior makes such a track improbable; a far-off minimum can fit slow Dopplers)")
+        why.extend(self._unchecked_ends())
         span = float(self.track.t_s[-1] - self.track.t_s[0]) if len(self.track.t_s) else 0.0
         if span < config.min_trust_span_s:
             why.append(f"too short a capture: {span:.1f} s of track, fewer than {config.min_trust_span_s:g} s "
                        "(a mirror trajectory may explain the data as well)")
         return not why, why
+
+    def _unchecked_ends(self) -> list[str]:
+        """Stretches of a second or more at an end of a segment's track that rest
+        on exactly as many receivers' Dopplers as a position needs (2-D: 2),
+        none redundant: there the track fits them whatever its course, so the
+        chi-square test and the calibration cannot see a wrong one, and a start
+        taken there is carried over the whole track.  The multi-target verdict's
+        rule (:func:`~dtrack.backend.multi.unchecked_spans`, its default
+        ``end_occupancy``), on the Dopplers the track kept.  Issue 16, U seed 14
+        (real dynamics, a car): rx3 silent for the first 3.5 s, the track
+        started 35 m off on rx1 and rx2 alone and stayed 25 m off, trusted with
+        sigmas of 1.7 m."""
+        from dtrack.backend.multi import MultiConfig, unchecked_spans   # multi imports this module
+        out = []
+        parts = self.segments or [self]
+        for i, part in enumerate(parts):
+            pr, t = part.problem, part.track.t_s
+            if not len(t):
+                continue
+            where = f"segment {i}: " if self.segments else ""
+            for a, b, n in unchecked_spans(pr.t_s, pr.receiver_index, range(len(pr.site.receivers)),
+                                           float(t[0]), float(t[-1]), pr.grid.step_s, pr.dim + 1,
+                                           MultiConfig().end_occupancy, at_ends_s=1.0):
+                out.append(f"{where}from {a:.1f} to {b:.1f} s, at an end of the track, it rests on {n} receivers' "
+                           "Dopplers (none redundant: it fits them whatever its course, so no test checks it there)")
+        return out
 
     def _calibration_doubts(self) -> list[str]:
         """Receivers whose noise the data could not tell from a misfit: their
