@@ -271,7 +271,8 @@ class DopplerTracker:
         self.t_update = None
         self.track_id = -1
         self.tentatives: list[_Tentative] = []
-        self.last_lost = None   # (t, x) of the last dropped track, for continuity
+        self.last_lost = None   # (t, f) of the last dropped track's last detection, for continuity
+        self.f_update = None    # the track's filtered Doppler at its last detection, Hz
         self.noise = AdaptiveRateNoise(config.hop_s, config.track_q_adapt_s, config.track_q_max_scale)
 
     def _sigma(self, snr_db):
@@ -329,21 +330,19 @@ class DopplerTracker:
                 if inside.size:
                     j = inside[np.argmin(np.abs(nu[inside]) / np.sqrt(S[inside]))]
                     self._update(cand_hz[j], cand_snr_db[j], ambiguous=crossing)
-                    self.t_update = t_s
+                    self.t_update, self.f_update = t_s, float(self.x[0])
                     out.f_hz, out.snr_db, out.ambiguous = float(cand_hz[j]), float(cand_snr_db[j]), crossing
                     used[j] = True
             if t_s - self.t_update > c.coast_max_s + 1e-9:
-                self.last_lost = (self.t_last, self.x.copy())
+                self.last_lost = (self.t_update, self.f_update)
                 self.x = None
         self._update_tentatives(t_s, cand_hz, cand_snr_db, claims, used, bool(used.any()))
         if self.x is not None:
             coast = t_s - self.t_update
             if not used.any() and c.reacquire_coast_s > 0 and coast >= c.reacquire_coast_s - 1e-9:
-                # Coasting on a stale rate: a confirmed-quality tentative within
-                # reach of the prediction is the drone, re-acquired now.
-                gate = min(c.gate_sigma * np.sqrt(self.P[0, 0]) + c.gate_min_hz,
-                           c.gate_max_hz + c.max_doppler_rate_hz_s / 2 * coast)
-                step = self._confirm(TrackStep(float(t_s)), t_s, near=(float(self.x[0]), gate))
+                # Coasting on a stale rate: a confirmed-quality tentative the
+                # drone's Doppler can have reached is the drone, re-acquired now.
+                step = self._confirm(TrackStep(float(t_s)), t_s, near=float(self.x[0]))
                 if step.track >= 0:
                     return step
             out.filtered_hz = float(self.x[0]) if np.isfinite(out.f_hz) else np.nan
@@ -401,10 +400,24 @@ class DopplerTracker:
                 survivors.append(_Tentative([float(t_s)], [float(cand_hz[j])], [float(cand_snr_db[j])]))
         self.tentatives = survivors
 
+    def reach_hz(self, t_s, t_from_s, f_from_hz) -> tuple[float, float]:
+        """Where a drone's Doppler can be at ``t_s`` after ``f_from_hz`` at
+        ``t_from_s``: ``(f_from_hz, gate_max_hz + max_doppler_rate_hz_s |dt|)``,
+        centre and half width, Hz.  Not the extrapolation of a track's Doppler
+        rate: the rate a track coasts on is stale once the drone turns, and on
+        real flights it turns most where its echo hides (near zero Doppler,
+        under a car's main lobe), so a tentative that continues the drone after
+        its turn must not be shut out (issue 16, U seed 14: the rate reached 32
+        Hz/s as the echo vanished near 0 Hz, the Doppler turned to -30 Hz/s,
+        and rx1 stayed off the drone for 7 s)."""
+        c = self.c
+        return float(f_from_hz), c.gate_max_hz + c.max_doppler_rate_hz_s * abs(t_s - t_from_s)
+
     def _confirm(self, out, t_s, near=None):
-        """Start a track from the best ready tentative; ``near = (f, gate)``
-        restricts it to tentatives within ``gate`` of ``f`` (re-acquisition
-        while coasting)."""
+        """Start a track from the best ready tentative; ``near`` (Hz, the
+        coasting track's prediction) restricts it to tentatives within
+        :meth:`reach_hz` of the coasting track's last detection, the one
+        nearest ``near`` (re-acquisition while coasting)."""
         c = self.c
         ready = []
         for tent in self.tentatives:
@@ -414,26 +427,24 @@ class DopplerTracker:
                 if abs(rate) <= c.max_doppler_rate_hz_s:
                     ready.append((tent, rate))
         if near is not None:
-            ready = [(tent, rate) for tent, rate in ready if abs(tent.f_hz[-1] - near[0]) <= near[1]]
-            ready.sort(key=lambda tr: abs(tr[0].f_hz[-1] - near[0]))
+            f0, gate = self.reach_hz(t_s, self.t_update, self.f_update)
+            ready = [(tent, rate) for tent, rate in ready if abs(tent.f_hz[-1] - f0) <= gate]
+            ready.sort(key=lambda tr: abs(tr[0].f_hz[-1] - near))
             ready = ready[:1]
         elif self.last_lost is not None:
             # Shortly after a loss (the drone hiding near zero Doppler, say)
-            # only a tentative near the lost track's extrapolation may take
-            # over: not a stronger mover elsewhere in the band.
-            t_l, x_l = self.last_lost
-            dt = t_s - t_l
-            if dt <= c.reacquire_s:
-                pred = x_l[0] + x_l[1] * dt
-                gate = c.gate_max_hz + c.max_doppler_rate_hz_s / 2 * dt
-                ready = [(tent, rate) for tent, rate in ready if abs(tent.f_hz[-1] - pred) <= gate]
+            # only a tentative the lost drone's Doppler can have reached may
+            # take over: not a stronger mover elsewhere in the band.
+            t_l, f_l = self.last_lost
+            if t_s - t_l <= c.reacquire_s:
+                f0, gate = self.reach_hz(t_s, t_l, f_l)
+                ready = [(tent, rate) for tent, rate in ready if abs(tent.f_hz[-1] - f0) <= gate]
         if not ready:
             return out
         if self.last_lost is not None and len(ready) > 1:
             # Prefer continuity with the track just lost, then strength.
-            t_l, x_l = self.last_lost
-            pred = x_l[0] + x_l[1] * (t_s - t_l)
-            tent, rate = min(ready, key=lambda tr: abs(tr[0].f_hz[-1] - pred))
+            f_l = self.last_lost[1]
+            tent, rate = min(ready, key=lambda tr: abs(tr[0].f_hz[-1] - f_l))
         else:
             tent, rate = max(ready, key=lambda tr: np.mean(tr[0].snr_db))
         self.tentatives = [t for t in self.tentatives if t is not tent]
@@ -449,7 +460,7 @@ class DopplerTracker:
             self.x, self.P = F @ self.x, F @ self.P @ F.T + Q
             self.t_last = ts[k]
             self._update(fs[k], ss[k])
-        self.t_update = t_s
+        self.t_update, self.f_update = t_s, float(self.x[0])
         self.track_id += 1
         out.track = self.track_id
         out.f_hz, out.snr_db = fs[-1], ss[-1]
