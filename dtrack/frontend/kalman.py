@@ -209,6 +209,12 @@ class _Tentative:
     f_hz: list = field(default_factory=list)
     snr_db: list = field(default_factory=list)
     concurrent: int = 0     # instants it was seen while the track was updated
+    #: its first detection (t_s, f_hz), kept when the history is trimmed
+    first: tuple = ()
+
+    def __post_init__(self):
+        if not self.first and self.t_s:
+            self.first = (self.t_s[0], self.f_hz[0])
 
     def rate(self):
         """Doppler rate over the last few detections, Hz/s."""
@@ -271,8 +277,8 @@ class DopplerTracker:
         self.t_update = None
         self.track_id = -1
         self.tentatives: list[_Tentative] = []
-        self.last_lost = None   # (t, f) of the last dropped track's last detection, for continuity
-        self.f_update = None    # the track's filtered Doppler at its last detection, Hz
+        self.last_lost = None   # at_update of the last dropped track, for continuity
+        self.at_update = None   # (t_s, f_hz, fdot_hz_s): the track's filtered state at its last detection
         self.noise = AdaptiveRateNoise(config.hop_s, config.track_q_adapt_s, config.track_q_max_scale)
 
     def _sigma(self, snr_db):
@@ -330,11 +336,12 @@ class DopplerTracker:
                 if inside.size:
                     j = inside[np.argmin(np.abs(nu[inside]) / np.sqrt(S[inside]))]
                     self._update(cand_hz[j], cand_snr_db[j], ambiguous=crossing)
-                    self.t_update, self.f_update = t_s, float(self.x[0])
+                    self.t_update = t_s
+                    self.at_update = (t_s, float(self.x[0]), float(self.x[1]))
                     out.f_hz, out.snr_db, out.ambiguous = float(cand_hz[j]), float(cand_snr_db[j]), crossing
                     used[j] = True
             if t_s - self.t_update > c.coast_max_s + 1e-9:
-                self.last_lost = (self.t_update, self.f_update)
+                self.last_lost = self.at_update
                 self.x = None
         self._update_tentatives(t_s, cand_hz, cand_snr_db, claims, used, bool(used.any()))
         if self.x is not None:
@@ -397,27 +404,54 @@ class DopplerTracker:
             survivors.append(tent)
         for j in range(len(cand_hz)):
             if not used[j] and j not in claims:
-                survivors.append(_Tentative([float(t_s)], [float(cand_hz[j])], [float(cand_snr_db[j])]))
+                tent = _Tentative([float(t_s)], [float(cand_hz[j])], [float(cand_snr_db[j])])
+                # a peak within the main lobe of one a tentative claims is that
+                # echo's (a split or merged peak): it began where that one did
+                near = [i for i in claims if not used[i] and abs(cand_hz[i] - cand_hz[j]) <= self.c.crossing_hz]
+                if near:
+                    tent.first = claims[min(near, key=lambda i: abs(cand_hz[i] - cand_hz[j]))].first
+                survivors.append(tent)
         self.tentatives = survivors
 
-    def reach_hz(self, t_s, t_from_s, f_from_hz) -> tuple[float, float]:
-        """Where a drone's Doppler can be at ``t_s`` after ``f_from_hz`` at
-        ``t_from_s``: ``(f_from_hz, gate_max_hz + max_doppler_rate_hz_s |dt|)``,
-        centre and half width, Hz.  Not the extrapolation of a track's Doppler
-        rate: the rate a track coasts on is stale once the drone turns, and on
-        real flights it turns most where its echo hides (near zero Doppler,
-        under a car's main lobe), so a tentative that continues the drone after
-        its turn must not be shut out (issue 16, U seed 14: the rate reached 32
-        Hz/s as the echo vanished near 0 Hz, the Doppler turned to -30 Hz/s,
-        and rx1 stayed off the drone for 7 s)."""
+    def reach_hz(self, t_s, t_from_s, f_from_hz, rate_from_hz_s) -> tuple[float, float]:
+        r"""Where a drone's Doppler can be at ``t_s`` after ``f_from_hz`` and
+        rate ``rate_from_hz_s`` at ``t_from_s``: the interval ``(lo, hi)``, Hz,
+
+        .. math::
+
+            f_0 + \dot f_0 \Delta t \pm \big(g + \tfrac{r}{2} |\Delta t|
+            + \tfrac{a}{2} \Delta t^2\big) \;\cap\; f_0 \pm (g + r |\Delta t|)
+
+        (``g`` = ``gate_max_hz``, ``r`` = ``max_doppler_rate_hz_s``, ``a`` =
+        ``max_doppler_accel_hz_s2``): the rate known to ``r / 2``, changing at
+        most at ``a``, never beyond ``r``.  The acceleration term is what a
+        stale rate misses: on real flights the Doppler turns most where the
+        echo hides (near zero Doppler, under a car's main lobe); issue 16, U
+        seed 14: rx1's rate reached 32 Hz/s as the echo vanished near 0 Hz, the
+        Doppler turned to -30 Hz/s, and the lost track's extrapolation shut the
+        drone's returning echo out for 7 s."""
         c = self.c
-        return float(f_from_hz), c.gate_max_hz + c.max_doppler_rate_hz_s * abs(t_s - t_from_s)
+        dt = abs(t_s - t_from_s)
+        centre = f_from_hz + rate_from_hz_s * (t_s - t_from_s)
+        half = c.gate_max_hz + 0.5 * c.max_doppler_rate_hz_s * dt + 0.5 * c.max_doppler_accel_hz_s2 * dt * dt
+        bound = c.gate_max_hz + c.max_doppler_rate_hz_s * dt
+        return max(centre - half, f_from_hz - bound), min(centre + half, f_from_hz + bound)
+
+    def _started_within_reach(self, tent, t_from_s, f_from_hz, rate_from_hz_s) -> bool:
+        """Whether a tentative's first detection lies within :meth:`reach_hz`
+        of the drone's Doppler ``f_from_hz`` and rate at ``t_from_s``.  A tentative is
+        a chain of consistent detections, so one that began out of the drone's
+        reach is another echo all along (issue 16, V seed 14: a car appeared
+        at 24 Hz 0.4 s after rx1's drone hid near 0 Hz)."""
+        t0, f0 = tent.first
+        lo, hi = self.reach_hz(t0, t_from_s, f_from_hz, rate_from_hz_s)
+        return lo <= f0 <= hi
 
     def _confirm(self, out, t_s, near=None):
         """Start a track from the best ready tentative; ``near`` (Hz, the
-        coasting track's prediction) restricts it to tentatives within
-        :meth:`reach_hz` of the coasting track's last detection, the one
-        nearest ``near`` (re-acquisition while coasting)."""
+        coasting track's prediction) restricts it to tentatives that began
+        within :meth:`reach_hz` of the coasting track's last detection, the
+        one nearest ``near`` (re-acquisition while coasting)."""
         c = self.c
         ready = []
         for tent in self.tentatives:
@@ -427,24 +461,22 @@ class DopplerTracker:
                 if abs(rate) <= c.max_doppler_rate_hz_s:
                     ready.append((tent, rate))
         if near is not None:
-            f0, gate = self.reach_hz(t_s, self.t_update, self.f_update)
-            ready = [(tent, rate) for tent, rate in ready if abs(tent.f_hz[-1] - f0) <= gate]
+            ready = [(tent, rate) for tent, rate in ready if self._started_within_reach(tent, *self.at_update)]
             ready.sort(key=lambda tr: abs(tr[0].f_hz[-1] - near))
             ready = ready[:1]
         elif self.last_lost is not None:
             # Shortly after a loss (the drone hiding near zero Doppler, say)
-            # only a tentative the lost drone's Doppler can have reached may
-            # take over: not a stronger mover elsewhere in the band.
-            t_l, f_l = self.last_lost
-            if t_s - t_l <= c.reacquire_s:
-                f0, gate = self.reach_hz(t_s, t_l, f_l)
-                ready = [(tent, rate) for tent, rate in ready if abs(tent.f_hz[-1] - f0) <= gate]
+            # only a tentative that began where the lost drone's Doppler can
+            # have got to may take over: not a mover that appeared elsewhere
+            # in the band.
+            if t_s - self.last_lost[0] <= c.reacquire_s:
+                ready = [(tent, rate) for tent, rate in ready if self._started_within_reach(tent, *self.last_lost)]
         if not ready:
             return out
         if self.last_lost is not None and len(ready) > 1:
             # Prefer continuity with the track just lost, then strength.
-            f_l = self.last_lost[1]
-            tent, rate = min(ready, key=lambda tr: abs(tr[0].f_hz[-1] - f_l))
+            t_l, f_l, rate_l = self.last_lost
+            tent, rate = min(ready, key=lambda tr: abs(tr[0].f_hz[-1] - f_l - rate_l * (t_s - t_l)))
         else:
             tent, rate = max(ready, key=lambda tr: np.mean(tr[0].snr_db))
         self.tentatives = [t for t in self.tentatives if t is not tent]
@@ -460,7 +492,8 @@ class DopplerTracker:
             self.x, self.P = F @ self.x, F @ self.P @ F.T + Q
             self.t_last = ts[k]
             self._update(fs[k], ss[k])
-        self.t_update, self.f_update = t_s, float(self.x[0])
+        self.t_update = t_s
+        self.at_update = (t_s, float(self.x[0]), float(self.x[1]))
         self.track_id += 1
         out.track = self.track_id
         out.f_hz, out.snr_db = fs[-1], ss[-1]
