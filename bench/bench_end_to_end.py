@@ -144,8 +144,8 @@ def run_tree(tree: Path, capture: Path, out: Path, mode: str) -> dict:
     t = s.get("truth", {})
     if "p90_m" not in t and t.get("segments"):
         t = next((seg for seg in t["segments"] if "p90_m" in seg), {})
-    return {"p90_m": t.get("p90_m"), "nees_in_band": t.get("nees_in_band_fraction"),
-            "trustworthy": s["trustworthy"], "wall_s": round(time.perf_counter() - t0, 2)}
+    return {"p90_m": t.get("p90_m"), "nees_in_band": t.get("nees_in_band_fraction"), "nees_mean": t.get("nees_mean"),
+            "trustworthy": s["trustworthy"], "why": s.get("why", []), "wall_s": round(time.perf_counter() - t0, 2)}
 
 
 def capture_for(out: Path, scenario: Scenario, sim: IqSimConfig, reuse: bool) -> Path:
@@ -175,7 +175,7 @@ def run_one(capture: Path, out: Path, mode: str) -> dict:
            "ratio_p90_to_bound_measured_iid": d.get("ratio_p90_to_bound_iid"),
            "bound_p90_measured_overlap_m": d.get("bound_p90_overlap_m"),
            "ratio_p90_to_bound_measured_overlap": d.get("ratio_p90_to_bound_overlap"),
-           "trustworthy": s["trustworthy"],
+           "trustworthy": s["trustworthy"], "why": s.get("why", []),
            "frontend_realtime_x": s["frontend"]["real_time_factor"],
            "dopplers": s["frontend"]["dopplers"], "instants": s["frontend"]["instants"]}
     if "online" in t and "causal_p90_m" in t["online"]:
@@ -202,7 +202,12 @@ def main(argv=None):
     p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_end_to_end", help="work folder")
     p.add_argument("--keep", action="store_true", help="keep the simulated captures")
     p.add_argument("--reuse", action="store_true", help="reuse kept captures whose sim.json matches")
+    p.add_argument("--summarise", type=Path, default=None,
+                   help="only print the issue-16 summary of the rows in this jsonl file (from --jsonl)")
     args = p.parse_args(argv)
+    if args.summarise is not None:
+        summarise_scores([json.loads(line) for line in args.summarise.read_text().splitlines() if line.strip()])
+        return
     rows = []
     tag = "" if args.dynamics == "ideal" else f"_{args.dynamics}"
     if args.sample_rate_hz != DEFAULT_RATE_HZ:
@@ -265,6 +270,8 @@ def pooled_scores(runs: list[dict]) -> dict:
     sc = [r["score"] for r in ok]
     loud = sum(s["instants_10db"] for s in sc)
     p90 = [r["p90_m"] for r in ok if r.get("p90_m") is not None]
+    nees = [r["nees_mean"] for r in ok if r.get("nees_mean") is not None]
+    band = [r["nees_in_band"] for r in ok if r.get("nees_in_band") is not None]
     return {"runs": len(runs), "failed": len(runs) - len(ok),
             "detected_10db_pooled": sum(s["detected_rows_10db"] for s in sc) / loud if loud else None,
             "detected_10db_worst": min((s["detected_10db"] for s in sc if s["detected_10db"] is not None),
@@ -276,12 +283,21 @@ def pooled_scores(runs: list[dict]) -> dict:
             "p90_worst_m": max(p90) if p90 else None,
             "runs_p90_over_0.25m": sum(1 for v in p90 if v > 0.25),
             "nan_rows": sum(s["nan_rows"] for s in sc),
-            "nonfinite_costs": sum(1 for s in sc if not s["final_cost_finite"])}
+            "nonfinite_costs": sum(1 for s in sc if not s["final_cost_finite"]),
+            "nees_mean_mean": float(np.mean(nees)) if nees else None,
+            "nees_in_band_mean": float(np.mean(band)) if band else None,
+            "trusted": sum(1 for r in ok if r.get("trustworthy")),
+            # trusted while the errors do not fit the covariance: the failure that matters
+            "trusted_nees_out_of_band": [f"{r.get('flight', '')}{r.get('seed', '')}" if "flight" in r else "?"
+                                         for r in ok if r.get("trustworthy") and (r.get("nees_in_band") or 0) < 0.5],
+            "trusted_p90_worst_m": max((r["p90_m"] for r in ok if r.get("trustworthy") and r.get("p90_m") is not None),
+                                       default=None)}
 
 
 def summarise_scores(rows: list[dict]) -> None:
     print("\nissue 16 (pooled over the runs; worst runs first below):")
-    for name, runs in (("this tree", rows), ("compare tree", [r["other"] for r in rows if "other" in r])):
+    others = [{"flight": r["flight"], "seed": r["seed"], **r["other"]} for r in rows if "other" in r]
+    for name, runs in (("this tree", rows), ("compare tree", others)):
         if runs:
             print(f"  {name}: {json.dumps(_rounded(pooled_scores(runs)))}")
     worst = sorted((r for r in rows if "score" in r), key=lambda r: r["score"]["detected_10db"] or 0)[:5]
