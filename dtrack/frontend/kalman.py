@@ -277,6 +277,7 @@ class DopplerTracker:
         self.t_update = None
         self.track_id = -1
         self.tentatives: list[_Tentative] = []
+        self.lost_others: list[_Tentative] = []   # other movers' tentatives lost within coast_max_s
         self.last_lost = None   # at_update of the last dropped track, for continuity
         self.at_update = None   # (t_s, f_hz, fdot_hz_s): the track's filtered state at its last detection
         self.noise = AdaptiveRateNoise(config.hop_s, config.track_q_adapt_s, config.track_q_max_scale)
@@ -392,6 +393,13 @@ class DopplerTracker:
         return claims
 
     def _update_tentatives(self, t_s, cand_hz, cand_snr_db, claims, used, track_updated=False):
+        # other movers whose echo vanished (into the zero-Doppler blind zone,
+        # say) are remembered for coast_max_s: one that comes back on its line
+        # is the same mover
+        kept = {id(t) for j, t in claims.items() if not used[j]}
+        self.lost_others = [t for t in self.lost_others if t_s - t.t_s[-1] <= self.c.coast_max_s + 1e-9] + [
+            t for t in self.tentatives if id(t) not in kept and len(t.t_s) >= self.c.confirm_hits
+            and t.concurrent >= 2]
         survivors = []
         for j, tent in claims.items():
             if used[j]:
@@ -404,6 +412,20 @@ class DopplerTracker:
             survivors.append(tent)
         for j in range(len(cand_hz)):
             if not used[j] and j not in claims:
+                # an echo back on the line of another mover lost a moment ago is
+                # that mover's, which goes on (a car leaving the blind zone near
+                # 0 Hz is not the drone that left it too; issue 16, V seeds 3
+                # and 14, rx2)
+                back = [o for o in self.lost_others
+                        if abs(o.predict_fitted(t_s) - cand_hz[j]) <= self.c.init_gate_hz]
+                if back:
+                    tent = min(back, key=lambda o: abs(o.predict_fitted(t_s) - cand_hz[j]))
+                    self.lost_others.remove(tent)
+                    tent.t_s.append(float(t_s))
+                    tent.f_hz.append(float(cand_hz[j]))
+                    tent.snr_db.append(float(cand_snr_db[j]))
+                    survivors.append(tent)
+                    continue
                 tent = _Tentative([float(t_s)], [float(cand_hz[j])], [float(cand_snr_db[j])])
                 # a peak within the main lobe of one a tentative claims is that
                 # echo's (a split or merged peak): it began where that one did
