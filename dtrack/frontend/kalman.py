@@ -278,8 +278,11 @@ class DopplerTracker:
         self.track_id = -1
         self.tentatives: list[_Tentative] = []
         self.lost_others: list[_Tentative] = []   # other movers' tentatives lost within coast_max_s
-        self.last_lost = None   # at_update of the last dropped track, for continuity
-        self.at_update = None   # (t_s, f_hz, fdot_hz_s): the track's filtered state at its last detection
+        self.last_lost = None   # anchor of the last dropped track, for continuity
+        # (t_s, f_hz, fdot_hz_s): the track's filtered state at the last detection it
+        # took after its confirmation (a track confirmed on a false alarm, never
+        # updated, does not move it), the reference of reach_hz
+        self.anchor = None
         self.noise = AdaptiveRateNoise(config.hop_s, config.track_q_adapt_s, config.track_q_max_scale)
 
     def _sigma(self, snr_db):
@@ -338,11 +341,11 @@ class DopplerTracker:
                     j = inside[np.argmin(np.abs(nu[inside]) / np.sqrt(S[inside]))]
                     self._update(cand_hz[j], cand_snr_db[j], ambiguous=crossing)
                     self.t_update = t_s
-                    self.at_update = (t_s, float(self.x[0]), float(self.x[1]))
+                    self.anchor = (t_s, float(self.x[0]), float(self.x[1]))
                     out.f_hz, out.snr_db, out.ambiguous = float(cand_hz[j]), float(cand_snr_db[j]), crossing
                     used[j] = True
             if t_s - self.t_update > c.coast_max_s + 1e-9:
-                self.last_lost = self.at_update
+                self.last_lost = self.anchor
                 self.x = None
         self._update_tentatives(t_s, cand_hz, cand_snr_db, claims, used, bool(used.any()))
         if self.x is not None:
@@ -472,8 +475,9 @@ class DopplerTracker:
     def _confirm(self, out, t_s, near=None):
         """Start a track from the best ready tentative; ``near`` (Hz, the
         coasting track's prediction) restricts it to tentatives that began
-        within :meth:`reach_hz` of the coasting track's last detection, the
-        one nearest ``near`` (re-acquisition while coasting)."""
+        within :meth:`reach_hz` of the anchor (the state at the last detection
+        a track took after its confirmation), the one nearest ``near``
+        (re-acquisition while coasting)."""
         c = self.c
         ready = []
         for tent in self.tentatives:
@@ -483,7 +487,7 @@ class DopplerTracker:
                 if abs(rate) <= c.max_doppler_rate_hz_s:
                     ready.append((tent, rate))
         if near is not None:
-            ready = [(tent, rate) for tent, rate in ready if self._started_within_reach(tent, *self.at_update)]
+            ready = [(tent, rate) for tent, rate in ready if self._started_within_reach(tent, *self.anchor)]
             ready.sort(key=lambda tr: abs(tr[0].f_hz[-1] - near))
             ready = ready[:1]
         elif self.last_lost is not None:
@@ -515,7 +519,8 @@ class DopplerTracker:
             self.t_last = ts[k]
             self._update(fs[k], ss[k])
         self.t_update = t_s
-        self.at_update = (t_s, float(self.x[0]), float(self.x[1]))
+        if self.anchor is None:
+            self.anchor = (t_s, float(self.x[0]), float(self.x[1]))
         self.track_id += 1
         out.track = self.track_id
         out.f_hz, out.snr_db = fs[-1], ss[-1]
