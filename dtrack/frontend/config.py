@@ -83,12 +83,6 @@ class FrontendConfig:
                                 unit="Hz", gt=0)
     max_doppler_rate_hz_s: float = param(40.0, "Largest Doppler rate of a drone; faster tentative tracks (a car "
                                          "passing close by) are not confirmed.", unit="Hz/s", gt=0)
-    max_doppler_accel_hz_s2: float = param(150.0, "Largest change of a drone's Doppler rate: a lost or coasting "
-                                           "track is re-acquired only by a tentative that began within reach of "
-                                           "its last state (kalman.DopplerTracker.reach_hz).  The window-mean "
-                                           "Doppler of the real-dynamics flights (V, L, U seeds 1-17, paper site): "
-                                           "99th percentile of |d2f/dt2| per receiver and flight, median 97, "
-                                           "largest 157 Hz/s^2.", unit="Hz/s^2", gt=0)
     fill_max_gap_s: float = param(0.25, "Missed instants inside a track are filled from the smoother when the "
                                   "gap is at most this long.", unit="s", ge=0)
     workers: int = param(2, "Cores for the receivers: 1 processes them one after the other in this process; "

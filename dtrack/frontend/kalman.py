@@ -279,7 +279,7 @@ class DopplerTracker:
         self.tentatives: list[_Tentative] = []
         self.lost_others: list[_Tentative] = []   # other movers' tentatives lost within coast_max_s
         self.last_lost = None   # anchor of the last dropped track, for continuity
-        # (t_s, f_hz, fdot_hz_s): the track's filtered state at the last detection it
+        # (t_s, f_hz, fdot_hz_s, its sigma): the track's filtered state at the last detection it
         # took after its confirmation (a track confirmed on a false alarm, never
         # updated, does not move it), the reference of reach_hz
         self.anchor = None
@@ -341,7 +341,7 @@ class DopplerTracker:
                     j = inside[np.argmin(np.abs(nu[inside]) / np.sqrt(S[inside]))]
                     self._update(cand_hz[j], cand_snr_db[j], ambiguous=crossing)
                     self.t_update = t_s
-                    self.anchor = (t_s, float(self.x[0]), float(self.x[1]))
+                    self.anchor = (t_s, float(self.x[0]), float(self.x[1]), float(np.sqrt(self.P[1, 1])))
                     out.f_hz, out.snr_db, out.ambiguous = float(cand_hz[j]), float(cand_snr_db[j]), crossing
                     used[j] = True
             if t_s - self.t_update > c.coast_max_s + 1e-9:
@@ -438,38 +438,42 @@ class DopplerTracker:
                 survivors.append(tent)
         self.tentatives = survivors
 
-    def reach_hz(self, t_s, t_from_s, f_from_hz, rate_from_hz_s) -> tuple[float, float]:
+    def reach_hz(self, t_s, t_from_s, f_from_hz, rate_from_hz_s, rate_sigma_hz_s=0.0) -> tuple[float, float]:
         r"""Where a drone's Doppler can be at ``t_s`` after ``f_from_hz`` and
-        rate ``rate_from_hz_s`` at ``t_from_s``: the interval ``(lo, hi)``, Hz,
+        rate ``rate_from_hz_s`` (its filter's sigma ``rate_sigma_hz_s``) at
+        ``t_from_s``: the interval ``(lo, hi)``, Hz,
 
         .. math::
 
-            f_0 + \dot f_0 \Delta t \pm \big(g + \tfrac{r}{2} |\Delta t|
-            + \tfrac{a}{2} \Delta t^2\big) \;\cap\; f_0 \pm (g + r |\Delta t|)
+            f_0 + \dot f_0 \Delta t \pm \big(g + (\tfrac{r}{2} + k \sigma_{\dot f})
+            |\Delta t|\big) \;\cap\; f_0 \pm (g + r |\Delta t|)
 
-        (``g`` = ``gate_max_hz``, ``r`` = ``max_doppler_rate_hz_s``, ``a`` =
-        ``max_doppler_accel_hz_s2``): the rate known to ``r / 2``, changing at
-        most at ``a``, never beyond ``r``.  The acceleration term is what a
-        stale rate misses: on real flights the Doppler turns most where the
-        echo hides (near zero Doppler, under a car's main lobe); issue 16, U
-        seed 14: rx1's rate reached 32 Hz/s as the echo vanished near 0 Hz, the
-        Doppler turned to -30 Hz/s, and the lost track's extrapolation shut the
-        drone's returning echo out for 7 s."""
+        (``g`` = ``gate_max_hz``, ``r`` = ``max_doppler_rate_hz_s``, ``k`` =
+        ``gate_sigma``): the rate known to ``r / 2`` beyond the filter's own
+        gate on it, never beyond ``r``.  Applied at a tentative's
+        *first* detection (:meth:`_started_within_reach`), where ``Delta t`` is
+        short: on the real-dynamics flights the window-mean Doppler departs
+        from its true-rate extrapolation by at most 4.8 Hz over 0.25 s and 17.8
+        Hz over 0.5 s (V, L, U seeds 1-17, 153 receiver-flights).  Before issue
+        16's second round the test was applied at a tentative's last detection:
+        a Doppler that turned where the echo hid was shut out (U seed 14: rx1's
+        rate reached 32 Hz/s as the echo vanished near 0 Hz, the Doppler turned
+        to -30 Hz/s, and rx1 stayed off the drone's returning echo for 7 s)."""
         c = self.c
         dt = abs(t_s - t_from_s)
         centre = f_from_hz + rate_from_hz_s * (t_s - t_from_s)
-        half = c.gate_max_hz + 0.5 * c.max_doppler_rate_hz_s * dt + 0.5 * c.max_doppler_accel_hz_s2 * dt * dt
+        half = c.gate_max_hz + (0.5 * c.max_doppler_rate_hz_s + c.gate_sigma * rate_sigma_hz_s) * dt
         bound = c.gate_max_hz + c.max_doppler_rate_hz_s * dt
         return max(centre - half, f_from_hz - bound), min(centre + half, f_from_hz + bound)
 
-    def _started_within_reach(self, tent, t_from_s, f_from_hz, rate_from_hz_s) -> bool:
+    def _started_within_reach(self, tent, t_from_s, f_from_hz, rate_from_hz_s, rate_sigma_hz_s) -> bool:
         """Whether a tentative's first detection lies within :meth:`reach_hz`
-        of the drone's Doppler ``f_from_hz`` and rate at ``t_from_s``.  A tentative is
+        of the drone's state (an anchor: time, Doppler, rate and its sigma).  A tentative is
         a chain of consistent detections, so one that began out of the drone's
         reach is another echo all along (issue 16, V seed 14: a car appeared
         at 24 Hz 0.4 s after rx1's drone hid near 0 Hz)."""
         t0, f0 = tent.first
-        lo, hi = self.reach_hz(t0, t_from_s, f_from_hz, rate_from_hz_s)
+        lo, hi = self.reach_hz(t0, t_from_s, f_from_hz, rate_from_hz_s, rate_sigma_hz_s)
         return lo <= f0 <= hi
 
     def _confirm(self, out, t_s, near=None):
@@ -501,7 +505,7 @@ class DopplerTracker:
             return out
         if self.last_lost is not None and len(ready) > 1:
             # Prefer continuity with the track just lost, then strength.
-            t_l, f_l, rate_l = self.last_lost
+            t_l, f_l, rate_l, _ = self.last_lost
             tent, rate = min(ready, key=lambda tr: abs(tr[0].f_hz[-1] - f_l - rate_l * (t_s - t_l)))
         else:
             tent, rate = max(ready, key=lambda tr: np.mean(tr[0].snr_db))
@@ -520,7 +524,7 @@ class DopplerTracker:
             self._update(fs[k], ss[k])
         self.t_update = t_s
         if self.anchor is None:
-            self.anchor = (t_s, float(self.x[0]), float(self.x[1]))
+            self.anchor = (t_s, float(self.x[0]), float(self.x[1]), float(np.sqrt(self.P[1, 1])))
         self.track_id += 1
         out.track = self.track_id
         out.f_hz, out.snr_db = fs[-1], ss[-1]
