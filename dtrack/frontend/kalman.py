@@ -36,8 +36,13 @@ fitted to its last six detections, :meth:`_Tentative.predict_fitted`).  One that
 (``concurrent``) is a different object: it may neither be associated with the
 track nor confirmed as a new one, so a stronger mover that crosses the
 drone's Doppler, or stays while the drone hides near zero Doppler, does not
-take the track over.  For ``reacquire_s`` after a loss a new track must
-start near the lost one's extrapolation.
+take the track over.  For ``reacquire_s`` after a loss, and when a
+coasting track is handed over, a new track must come from a tentative whose
+*first* detection lies within the drone's reach of the last state a track
+took after its confirmation (:meth:`DopplerTracker.reach_hz`, the anchor); a
+peak within the main lobe of a claimed one counts as beginning where that
+tentative began, and another mover whose echo vanished is remembered for
+``coast_max_s``, so an echo back on its fitted line continues it.
 
 Crossings: while another established mover is predicted (on the line fitted
 to its last detections) within ``crossing_hz + |fdot| T / 2`` of the track
