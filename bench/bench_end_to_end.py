@@ -19,7 +19,9 @@ Issue 16 (real dynamics, a car beside the drone): ``--dynamics real`` flies
 the flights of :mod:`dtrack.sim.dynamics`; every run is also scored from its
 output files (:func:`score_outputs`): the share of the instants where the
 drone's echo is >= 10 dB above the noise after integration
-(:func:`dtrack.sim.echo.echo_snr_db`) that have a row in dopplers.csv, the
+(:func:`dtrack.sim.echo.echo_snr_db`) that have a row in dopplers.csv (and
+that have one within 2 Hz of the drone's Doppler: a row on the car counts in
+the first, not in the second), the
 rows that follow the car (nearer its Doppler than the drone's, and > 2 Hz off
 the drone's, the truth from :mod:`dtrack.evaluate.truth_doppler`), the rows'
 Doppler RMSE, and NaN anywhere in track.csv or summary.json's final cost.
@@ -92,7 +94,7 @@ def score_outputs(capture: Path, out: Path, config: FrontendConfig = FrontendCon
     grid = grid[truth_covers_windows(truth, grid, T)]
     snr = echo_snr_db(capture, grid, T, config.block_s, config.taper, config.zero_pad)
     car = mover_dopplers_hz(site, info, sim, grid, T)
-    loud = have = captured = 0
+    loud = have = have_right = captured = 0
     err = []
     per_rx = {}
     for i, rid in enumerate(site.receiver_ids):
@@ -107,9 +109,13 @@ def score_outputs(capture: Path, out: Path, config: FrontendConfig = FrontendCon
         follows_car = np.isfinite(car_f) & (np.abs(f - car_f) < np.abs(e)) & (np.abs(e) > 2.0)
         got = np.zeros(len(grid), dtype=bool)
         got[k] = True
+        # a row on the car or a false alarm is no detection of the drone
+        right = np.zeros(len(grid), dtype=bool)
+        right[k[np.abs(e) <= 2.0]] = True
         is_loud = snr[i] >= 10.0
         loud += int(is_loud.sum())
         have += int((got & is_loud).sum())
+        have_right += int((right & is_loud).sum())
         captured += int(follows_car.sum())
         per_rx[rid] = {"detected_10db": float(got[is_loud].mean()) if is_loud.any() else None,
                        "captured": int(follows_car.sum()),
@@ -125,6 +131,7 @@ def score_outputs(capture: Path, out: Path, config: FrontendConfig = FrontendCon
     summary = json.loads((out / "summary.json").read_text())
     cost = summary.get("final_cost")
     return {"detected_10db": have / loud if loud else None, "instants_10db": loud, "detected_rows_10db": have,
+            "detected_right_10db": have_right / loud if loud else None, "detected_right_rows_10db": have_right,
             "captured": captured, "doppler_rmse_hz": float(np.sqrt(np.mean(e ** 2))) if len(e) else None,
             "doppler_rows": int(len(e)), "nan_rows": nan_rows, "final_cost_finite": cost is not None,
             "per_receiver": per_rx}
@@ -274,6 +281,8 @@ def pooled_scores(runs: list[dict]) -> dict:
     band = [r["nees_in_band"] for r in ok if r.get("nees_in_band") is not None]
     return {"runs": len(runs), "failed": len(runs) - len(ok),
             "detected_10db_pooled": sum(s["detected_rows_10db"] for s in sc) / loud if loud else None,
+            "detected_right_10db_pooled": (sum(s.get("detected_right_rows_10db", 0) for s in sc) / loud
+                                           if loud and all("detected_right_rows_10db" in s for s in sc) else None),
             "detected_10db_worst": min((s["detected_10db"] for s in sc if s["detected_10db"] is not None),
                                        default=None),
             "runs_below_95pct": sum(1 for s in sc if s["detected_10db"] is not None and s["detected_10db"] < 0.95),
