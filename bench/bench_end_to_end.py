@@ -19,7 +19,9 @@ Issue 16 (real dynamics, a car beside the drone): ``--dynamics real`` flies
 the flights of :mod:`dtrack.sim.dynamics`; every run is also scored from its
 output files (:func:`score_outputs`): the share of the instants where the
 drone's echo is >= 10 dB above the noise after integration
-(:func:`dtrack.sim.echo.echo_snr_db`) that have a row in dopplers.csv, the
+(:func:`dtrack.sim.echo.echo_snr_db`) that have a row in dopplers.csv (and
+that have one within 2 Hz of the drone's Doppler: a row on the car counts in
+the first, not in the second), the
 rows that follow the car (nearer its Doppler than the drone's, and > 2 Hz off
 the drone's, the truth from :mod:`dtrack.evaluate.truth_doppler`), the rows'
 Doppler RMSE, and NaN anywhere in track.csv or summary.json's final cost.
@@ -92,7 +94,7 @@ def score_outputs(capture: Path, out: Path, config: FrontendConfig = FrontendCon
     grid = grid[truth_covers_windows(truth, grid, T)]
     snr = echo_snr_db(capture, grid, T, config.block_s, config.taper, config.zero_pad)
     car = mover_dopplers_hz(site, info, sim, grid, T)
-    loud = have = captured = 0
+    loud = have = have_right = captured = 0
     err = []
     per_rx = {}
     for i, rid in enumerate(site.receiver_ids):
@@ -107,9 +109,13 @@ def score_outputs(capture: Path, out: Path, config: FrontendConfig = FrontendCon
         follows_car = np.isfinite(car_f) & (np.abs(f - car_f) < np.abs(e)) & (np.abs(e) > 2.0)
         got = np.zeros(len(grid), dtype=bool)
         got[k] = True
+        # a row on the car or a false alarm is no detection of the drone
+        right = np.zeros(len(grid), dtype=bool)
+        right[k[np.abs(e) <= 2.0]] = True
         is_loud = snr[i] >= 10.0
         loud += int(is_loud.sum())
         have += int((got & is_loud).sum())
+        have_right += int((right & is_loud).sum())
         captured += int(follows_car.sum())
         per_rx[rid] = {"detected_10db": float(got[is_loud].mean()) if is_loud.any() else None,
                        "captured": int(follows_car.sum()),
@@ -125,6 +131,7 @@ def score_outputs(capture: Path, out: Path, config: FrontendConfig = FrontendCon
     summary = json.loads((out / "summary.json").read_text())
     cost = summary.get("final_cost")
     return {"detected_10db": have / loud if loud else None, "instants_10db": loud, "detected_rows_10db": have,
+            "detected_right_10db": have_right / loud if loud else None, "detected_right_rows_10db": have_right,
             "captured": captured, "doppler_rmse_hz": float(np.sqrt(np.mean(e ** 2))) if len(e) else None,
             "doppler_rows": int(len(e)), "nan_rows": nan_rows, "final_cost_finite": cost is not None,
             "per_receiver": per_rx}
@@ -144,8 +151,8 @@ def run_tree(tree: Path, capture: Path, out: Path, mode: str) -> dict:
     t = s.get("truth", {})
     if "p90_m" not in t and t.get("segments"):
         t = next((seg for seg in t["segments"] if "p90_m" in seg), {})
-    return {"p90_m": t.get("p90_m"), "nees_in_band": t.get("nees_in_band_fraction"),
-            "trustworthy": s["trustworthy"], "wall_s": round(time.perf_counter() - t0, 2)}
+    return {"p90_m": t.get("p90_m"), "nees_in_band": t.get("nees_in_band_fraction"), "nees_mean": t.get("nees_mean"),
+            "trustworthy": s["trustworthy"], "why": s.get("why", []), "wall_s": round(time.perf_counter() - t0, 2)}
 
 
 def capture_for(out: Path, scenario: Scenario, sim: IqSimConfig, reuse: bool) -> Path:
@@ -175,7 +182,7 @@ def run_one(capture: Path, out: Path, mode: str) -> dict:
            "ratio_p90_to_bound_measured_iid": d.get("ratio_p90_to_bound_iid"),
            "bound_p90_measured_overlap_m": d.get("bound_p90_overlap_m"),
            "ratio_p90_to_bound_measured_overlap": d.get("ratio_p90_to_bound_overlap"),
-           "trustworthy": s["trustworthy"],
+           "trustworthy": s["trustworthy"], "why": s.get("why", []),
            "frontend_realtime_x": s["frontend"]["real_time_factor"],
            "dopplers": s["frontend"]["dopplers"], "instants": s["frontend"]["instants"]}
     if "online" in t and "causal_p90_m" in t["online"]:
@@ -202,7 +209,12 @@ def main(argv=None):
     p.add_argument("--out", type=Path, default=ROOT / "out" / "bench_end_to_end", help="work folder")
     p.add_argument("--keep", action="store_true", help="keep the simulated captures")
     p.add_argument("--reuse", action="store_true", help="reuse kept captures whose sim.json matches")
+    p.add_argument("--summarise", type=Path, default=None,
+                   help="only print the issue-16 summary of the rows in this jsonl file (from --jsonl)")
     args = p.parse_args(argv)
+    if args.summarise is not None:
+        summarise_scores([json.loads(line) for line in args.summarise.read_text().splitlines() if line.strip()])
+        return
     rows = []
     tag = "" if args.dynamics == "ideal" else f"_{args.dynamics}"
     if args.sample_rate_hz != DEFAULT_RATE_HZ:
@@ -265,8 +277,12 @@ def pooled_scores(runs: list[dict]) -> dict:
     sc = [r["score"] for r in ok]
     loud = sum(s["instants_10db"] for s in sc)
     p90 = [r["p90_m"] for r in ok if r.get("p90_m") is not None]
+    nees = [r["nees_mean"] for r in ok if r.get("nees_mean") is not None]
+    band = [r["nees_in_band"] for r in ok if r.get("nees_in_band") is not None]
     return {"runs": len(runs), "failed": len(runs) - len(ok),
             "detected_10db_pooled": sum(s["detected_rows_10db"] for s in sc) / loud if loud else None,
+            "detected_right_10db_pooled": (sum(s.get("detected_right_rows_10db", 0) for s in sc) / loud
+                                           if loud and all("detected_right_rows_10db" in s for s in sc) else None),
             "detected_10db_worst": min((s["detected_10db"] for s in sc if s["detected_10db"] is not None),
                                        default=None),
             "runs_below_95pct": sum(1 for s in sc if s["detected_10db"] is not None and s["detected_10db"] < 0.95),
@@ -276,12 +292,21 @@ def pooled_scores(runs: list[dict]) -> dict:
             "p90_worst_m": max(p90) if p90 else None,
             "runs_p90_over_0.25m": sum(1 for v in p90 if v > 0.25),
             "nan_rows": sum(s["nan_rows"] for s in sc),
-            "nonfinite_costs": sum(1 for s in sc if not s["final_cost_finite"])}
+            "nonfinite_costs": sum(1 for s in sc if not s["final_cost_finite"]),
+            "nees_mean_mean": float(np.mean(nees)) if nees else None,
+            "nees_in_band_mean": float(np.mean(band)) if band else None,
+            "trusted": sum(1 for r in ok if r.get("trustworthy")),
+            # trusted while the errors do not fit the covariance: the failure that matters
+            "trusted_nees_out_of_band": [f"{r.get('flight', '')}{r.get('seed', '')}" if "flight" in r else "?"
+                                         for r in ok if r.get("trustworthy") and (r.get("nees_in_band") or 0) < 0.5],
+            "trusted_p90_worst_m": max((r["p90_m"] for r in ok if r.get("trustworthy") and r.get("p90_m") is not None),
+                                       default=None)}
 
 
 def summarise_scores(rows: list[dict]) -> None:
     print("\nissue 16 (pooled over the runs; worst runs first below):")
-    for name, runs in (("this tree", rows), ("compare tree", [r["other"] for r in rows if "other" in r])):
+    others = [{"flight": r["flight"], "seed": r["seed"], **r["other"]} for r in rows if "other" in r]
+    for name, runs in (("this tree", rows), ("compare tree", others)):
         if runs:
             print(f"  {name}: {json.dumps(_rounded(pooled_scores(runs)))}")
     worst = sorted((r for r in rows if "score" in r), key=lambda r: r["score"]["detected_10db"] or 0)[:5]

@@ -36,8 +36,13 @@ fitted to its last six detections, :meth:`_Tentative.predict_fitted`).  One that
 (``concurrent``) is a different object: it may neither be associated with the
 track nor confirmed as a new one, so a stronger mover that crosses the
 drone's Doppler, or stays while the drone hides near zero Doppler, does not
-take the track over.  For ``reacquire_s`` after a loss a new track must
-start near the lost one's extrapolation.
+take the track over.  For ``reacquire_s`` after a loss, and when a
+coasting track is handed over, a new track must come from a tentative whose
+*first* detection lies within the drone's reach of the last state a track
+took after its confirmation (:meth:`DopplerTracker.reach_hz`, the anchor); a
+peak within the main lobe of a claimed one counts as beginning where that
+tentative began, and another mover whose echo vanished is remembered for
+``coast_max_s``, so an echo back on its fitted line continues it.
 
 Crossings: while another established mover is predicted (on the line fitted
 to its last detections) within ``crossing_hz + |fdot| T / 2`` of the track
@@ -209,6 +214,12 @@ class _Tentative:
     f_hz: list = field(default_factory=list)
     snr_db: list = field(default_factory=list)
     concurrent: int = 0     # instants it was seen while the track was updated
+    #: its first detection (t_s, f_hz), kept when the history is trimmed
+    first: tuple = ()
+
+    def __post_init__(self):
+        if not self.first and self.t_s:
+            self.first = (self.t_s[0], self.f_hz[0])
 
     def rate(self):
         """Doppler rate over the last few detections, Hz/s."""
@@ -271,7 +282,12 @@ class DopplerTracker:
         self.t_update = None
         self.track_id = -1
         self.tentatives: list[_Tentative] = []
-        self.last_lost = None   # (t, x) of the last dropped track, for continuity
+        self.lost_others: list[_Tentative] = []   # other movers' tentatives lost within coast_max_s
+        self.last_lost = None   # anchor of the last dropped track, for continuity
+        # (t_s, f_hz, fdot_hz_s, its sigma): the track's filtered state at the last detection it
+        # took after its confirmation (a track confirmed on a false alarm, never
+        # updated, does not move it), the reference of reach_hz
+        self.anchor = None
         self.noise = AdaptiveRateNoise(config.hop_s, config.track_q_adapt_s, config.track_q_max_scale)
 
     def _sigma(self, snr_db):
@@ -330,20 +346,19 @@ class DopplerTracker:
                     j = inside[np.argmin(np.abs(nu[inside]) / np.sqrt(S[inside]))]
                     self._update(cand_hz[j], cand_snr_db[j], ambiguous=crossing)
                     self.t_update = t_s
+                    self.anchor = (t_s, float(self.x[0]), float(self.x[1]), float(np.sqrt(self.P[1, 1])))
                     out.f_hz, out.snr_db, out.ambiguous = float(cand_hz[j]), float(cand_snr_db[j]), crossing
                     used[j] = True
             if t_s - self.t_update > c.coast_max_s + 1e-9:
-                self.last_lost = (self.t_last, self.x.copy())
+                self.last_lost = self.anchor
                 self.x = None
         self._update_tentatives(t_s, cand_hz, cand_snr_db, claims, used, bool(used.any()))
         if self.x is not None:
             coast = t_s - self.t_update
             if not used.any() and c.reacquire_coast_s > 0 and coast >= c.reacquire_coast_s - 1e-9:
-                # Coasting on a stale rate: a confirmed-quality tentative within
-                # reach of the prediction is the drone, re-acquired now.
-                gate = min(c.gate_sigma * np.sqrt(self.P[0, 0]) + c.gate_min_hz,
-                           c.gate_max_hz + c.max_doppler_rate_hz_s / 2 * coast)
-                step = self._confirm(TrackStep(float(t_s)), t_s, near=(float(self.x[0]), gate))
+                # Coasting on a stale rate: a confirmed-quality tentative the
+                # drone's Doppler can have reached is the drone, re-acquired now.
+                step = self._confirm(TrackStep(float(t_s)), t_s, near=float(self.x[0]))
                 if step.track >= 0:
                     return step
             out.filtered_hz = float(self.x[0]) if np.isfinite(out.f_hz) else np.nan
@@ -386,6 +401,13 @@ class DopplerTracker:
         return claims
 
     def _update_tentatives(self, t_s, cand_hz, cand_snr_db, claims, used, track_updated=False):
+        # other movers whose echo vanished (into the zero-Doppler blind zone,
+        # say) are remembered for coast_max_s: one that comes back on its line
+        # is the same mover
+        kept = {id(t) for j, t in claims.items() if not used[j]}
+        self.lost_others = [t for t in self.lost_others if t_s - t.t_s[-1] <= self.c.coast_max_s + 1e-9] + [
+            t for t in self.tentatives if id(t) not in kept and len(t.t_s) >= self.c.confirm_hits
+            and t.concurrent >= 2]
         survivors = []
         for j, tent in claims.items():
             if used[j]:
@@ -398,13 +420,73 @@ class DopplerTracker:
             survivors.append(tent)
         for j in range(len(cand_hz)):
             if not used[j] and j not in claims:
-                survivors.append(_Tentative([float(t_s)], [float(cand_hz[j])], [float(cand_snr_db[j])]))
+                # an echo back on the line of another mover lost a moment ago is
+                # that mover's, which goes on (a car leaving the blind zone near
+                # 0 Hz is not the drone that left it too; issue 16, V seeds 3
+                # and 14, rx2)
+                back = [o for o in self.lost_others
+                        if abs(o.predict_fitted(t_s) - cand_hz[j]) <= self.c.init_gate_hz]
+                if back:
+                    tent = min(back, key=lambda o: abs(o.predict_fitted(t_s) - cand_hz[j]))
+                    self.lost_others.remove(tent)
+                    tent.t_s.append(float(t_s))
+                    tent.f_hz.append(float(cand_hz[j]))
+                    tent.snr_db.append(float(cand_snr_db[j]))
+                    survivors.append(tent)
+                    continue
+                tent = _Tentative([float(t_s)], [float(cand_hz[j])], [float(cand_snr_db[j])])
+                # a peak within the main lobe of one a tentative claims is that
+                # echo's (a split or merged peak): it began where that one did
+                near = [i for i in claims if not used[i] and abs(cand_hz[i] - cand_hz[j]) <= self.c.crossing_hz]
+                if near:
+                    tent.first = claims[min(near, key=lambda i: abs(cand_hz[i] - cand_hz[j]))].first
+                survivors.append(tent)
         self.tentatives = survivors
 
+    def reach_hz(self, t_s, t_from_s, f_from_hz, rate_from_hz_s, rate_sigma_hz_s=0.0) -> tuple[float, float]:
+        r"""Where a drone's Doppler can be at ``t_s`` after ``f_from_hz`` and
+        rate ``rate_from_hz_s`` (its filter's sigma ``rate_sigma_hz_s``) at
+        ``t_from_s``: the interval ``(lo, hi)``, Hz,
+
+        .. math::
+
+            f_0 + \dot f_0 \Delta t \pm \big(g + (\tfrac{r}{2} + k \sigma_{\dot f})
+            |\Delta t|\big) \;\cap\; f_0 \pm (g + r |\Delta t|)
+
+        (``g`` = ``gate_max_hz``, ``r`` = ``max_doppler_rate_hz_s``, ``k`` =
+        ``gate_sigma``): the rate known to ``r / 2`` beyond the filter's own
+        gate on it, never beyond ``r``.  Applied at a tentative's
+        *first* detection (:meth:`_started_within_reach`), where ``Delta t`` is
+        short: on the real-dynamics flights the window-mean Doppler departs
+        from its true-rate extrapolation by at most 4.8 Hz over 0.25 s and 17.8
+        Hz over 0.5 s (V, L, U seeds 1-17, 153 receiver-flights).  Before issue
+        16's second round the test was applied at a tentative's last detection:
+        a Doppler that turned where the echo hid was shut out (U seed 14: rx1's
+        rate reached 32 Hz/s as the echo vanished near 0 Hz, the Doppler turned
+        to -30 Hz/s, and rx1 stayed off the drone's returning echo for 7 s)."""
+        c = self.c
+        dt = abs(t_s - t_from_s)
+        centre = f_from_hz + rate_from_hz_s * (t_s - t_from_s)
+        half = c.gate_max_hz + (0.5 * c.max_doppler_rate_hz_s + c.gate_sigma * rate_sigma_hz_s) * dt
+        bound = c.gate_max_hz + c.max_doppler_rate_hz_s * dt
+        return max(centre - half, f_from_hz - bound), min(centre + half, f_from_hz + bound)
+
+    def _started_within_reach(self, tent, t_from_s, f_from_hz, rate_from_hz_s, rate_sigma_hz_s) -> bool:
+        """Whether a tentative's first detection lies within :meth:`reach_hz`
+        of the drone's state (an anchor: time, Doppler, rate and its sigma).  A tentative is
+        a chain of consistent detections, so one that began out of the drone's
+        reach is another echo all along (issue 16, V seed 14: a car appeared
+        at 24 Hz 0.4 s after rx1's drone hid near 0 Hz)."""
+        t0, f0 = tent.first
+        lo, hi = self.reach_hz(t0, t_from_s, f_from_hz, rate_from_hz_s, rate_sigma_hz_s)
+        return lo <= f0 <= hi
+
     def _confirm(self, out, t_s, near=None):
-        """Start a track from the best ready tentative; ``near = (f, gate)``
-        restricts it to tentatives within ``gate`` of ``f`` (re-acquisition
-        while coasting)."""
+        """Start a track from the best ready tentative; ``near`` (Hz, the
+        coasting track's prediction) restricts it to tentatives that began
+        within :meth:`reach_hz` of the anchor (the state at the last detection
+        a track took after its confirmation), the one nearest ``near``
+        (re-acquisition while coasting)."""
         c = self.c
         ready = []
         for tent in self.tentatives:
@@ -414,26 +496,22 @@ class DopplerTracker:
                 if abs(rate) <= c.max_doppler_rate_hz_s:
                     ready.append((tent, rate))
         if near is not None:
-            ready = [(tent, rate) for tent, rate in ready if abs(tent.f_hz[-1] - near[0]) <= near[1]]
-            ready.sort(key=lambda tr: abs(tr[0].f_hz[-1] - near[0]))
+            ready = [(tent, rate) for tent, rate in ready if self._started_within_reach(tent, *self.anchor)]
+            ready.sort(key=lambda tr: abs(tr[0].f_hz[-1] - near))
             ready = ready[:1]
         elif self.last_lost is not None:
             # Shortly after a loss (the drone hiding near zero Doppler, say)
-            # only a tentative near the lost track's extrapolation may take
-            # over: not a stronger mover elsewhere in the band.
-            t_l, x_l = self.last_lost
-            dt = t_s - t_l
-            if dt <= c.reacquire_s:
-                pred = x_l[0] + x_l[1] * dt
-                gate = c.gate_max_hz + c.max_doppler_rate_hz_s / 2 * dt
-                ready = [(tent, rate) for tent, rate in ready if abs(tent.f_hz[-1] - pred) <= gate]
+            # only a tentative that began where the lost drone's Doppler can
+            # have got to may take over: not a mover that appeared elsewhere
+            # in the band.
+            if t_s - self.last_lost[0] <= c.reacquire_s:
+                ready = [(tent, rate) for tent, rate in ready if self._started_within_reach(tent, *self.last_lost)]
         if not ready:
             return out
         if self.last_lost is not None and len(ready) > 1:
             # Prefer continuity with the track just lost, then strength.
-            t_l, x_l = self.last_lost
-            pred = x_l[0] + x_l[1] * (t_s - t_l)
-            tent, rate = min(ready, key=lambda tr: abs(tr[0].f_hz[-1] - pred))
+            t_l, f_l, rate_l, _ = self.last_lost
+            tent, rate = min(ready, key=lambda tr: abs(tr[0].f_hz[-1] - f_l - rate_l * (t_s - t_l)))
         else:
             tent, rate = max(ready, key=lambda tr: np.mean(tr[0].snr_db))
         self.tentatives = [t for t in self.tentatives if t is not tent]
@@ -450,6 +528,8 @@ class DopplerTracker:
             self.t_last = ts[k]
             self._update(fs[k], ss[k])
         self.t_update = t_s
+        if self.anchor is None:
+            self.anchor = (t_s, float(self.x[0]), float(self.x[1]), float(np.sqrt(self.P[1, 1])))
         self.track_id += 1
         out.track = self.track_id
         out.f_hz, out.snr_db = fs[-1], ss[-1]
