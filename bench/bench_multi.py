@@ -260,6 +260,8 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seeds", type=int, default=50)
     p.add_argument("--first-seed", type=int, default=0)
+    p.add_argument("--seed-list", default=None,
+                   help="comma-separated seeds to run instead of --first-seed/--seeds (e.g. the runs a change is about)")
     p.add_argument("--scenes", default=",".join(SCENES))
     p.add_argument("--duration-s", type=float, default=20.0)
     p.add_argument("--layout", default="paper")
@@ -285,8 +287,9 @@ def main(argv=None):
     iq = ({"sample_rate_hz": a.sample_rate_hz, "work_dir": str(a.out / "iq"), "keep": a.keep_captures,
            "noise_hz": a.noise_hz, "noise_model": a.noise_model}
           if a.level == "iq" else None)
-    jobs = [(sc, s, a.duration_s, a.layout, not a.no_single, iq) for s in range(a.first_seed, a.first_seed + a.seeds)
-            for sc in a.scenes.split(",")]
+    seeds = ([int(x) for x in a.seed_list.split(",")] if a.seed_list
+             else range(a.first_seed, a.first_seed + a.seeds))
+    jobs = [(sc, s, a.duration_s, a.layout, not a.no_single, iq) for s in seeds for sc in a.scenes.split(",")]
     a.out.mkdir(parents=True, exist_ok=True)
     rows = []
     with ProcessPoolExecutor(a.workers) as ex:

@@ -174,7 +174,11 @@ class MultiResult:
         worse (``primary_crossings``, :meth:`MultiTracker.resolve_crossings`);
         for a second or more at one of its ends the drone's track rests on
         exactly as many receivers as it needs, none redundant (``primary_unchecked``,
-        :func:`unchecked_spans`); the track spans fewer than ``config.min_trust_span_s`` seconds.
+        :func:`unchecked_spans`); the drone's track is explained better at another altitude than
+        the site's (``primary_altitude``, :meth:`MultiTracker.primary_altitude_doubts`); another
+        mover is not ruled out as the drone by the margin ``ln(1/risk)``
+        (``primary_alternatives``, :meth:`MultiTracker.drone_alternatives`); the track
+        spans fewer than ``config.min_trust_span_s`` seconds.
         """
         info = self.info
         if self.tracks.primary is None:
@@ -190,6 +194,8 @@ class MultiResult:
                    for w in info.get("primary_integrity", []))
         why.extend(info.get("primary_crossings", []))
         why.extend(info.get("primary_unchecked", []))
+        why.extend(info.get("primary_altitude", []))
+        why.extend(info.get("primary_alternatives", []))
         span = target["t_last_s"] - target["t_first_s"]
         if span < config.min_trust_span_s:
             why.append(f"too short a track: {span:.1f} s, fewer than {config.min_trust_span_s:g} s")
@@ -555,18 +561,84 @@ class MultiTracker:
         if len(fly) < 2:
             return
         for j in fly:
-            mv, rows = self.movers[j], np.flatnonzero(self.owner == j)
-            at_h0 = self.solve(replace(mv, altitude_m=h0), rows)
-            if at_h0 is None:
+            deficit = self.altitude_deficit(j)
+            if deficit is not None:
+                self.movers[j].evidence = {**self.movers[j].evidence, **deficit}
+
+    def altitude_deficit(self, j: int, ground: bool = False) -> dict | None:
+        """Mover ``j``'s altitude deficit ``c(h0) - min_h c(h)`` over ``h = h0`` and
+        ``h0 +`` :data:`ALTITUDE_OFFSETS_M` (and the ground, ``ground_height_m``, when ``ground``;
+        2-D sites; cost units, >= 0), the altitude of that minimum, and the reduced chi-square of
+        the solution at ``h0`` (None: it cannot be solved there).
+
+        The site says the drone flies at ``h0``: for the drone's track
+        ``2 deficit`` is about chi-square with one degree of freedom (the
+        altitude is one more parameter), while a track of a mover at another
+        altitude, or of echoes of several, is explained better elsewhere.
+        """
+        h0 = float(self.site.target_altitude_m)
+        mv, rows = self.movers[j], np.flatnonzero(self.owner == j)
+        at_h0 = self.solve(replace(mv, altitude_m=h0), rows)
+        if at_h0 is None:
+            return None
+        costs = {h0: at_h0.cost}
+        heights = [h0 + dh for dh in ALTITUDE_OFFSETS_M] + ([float(self.multi.ground_height_m)] if ground else [])
+        for h in heights:
+            trial = self.solve(replace(at_h0, altitude_m=h), rows)
+            if trial is not None:
+                costs[h] = min(trial.cost, costs.get(h, np.inf))
+        best_h = min(costs, key=costs.get)
+        return {"altitude_deficit": float(costs[h0] - costs[best_h]), "best_altitude_m": float(best_h),
+                "reduced_chi_square_at_site_altitude": float(at_h0.test.statistic / max(at_h0.test.dof, 1))}
+
+    def drone_alternatives(self, j: int, found: dict | None = None) -> list[str]:
+        """Other movers that the data do not rule out as the drone (2-D sites; 3-D: none).
+
+        The hypothesis "mover ``j`` is the drone, at the site's altitude ``h0``,
+        and mover ``k`` at whatever height explains it best (the ground, or a
+        second drone's own altitude)" against the one with ``j`` and ``k``
+        exchanged has the log-likelihood ratio
+
+        .. math::
+
+            \\Lambda_{jk} = D_k - D_j, \\qquad D = c(h_0) - \\min_h c(h)
+
+        (each deficit over ``h0 +`` :data:`ALTITUDE_OFFSETS_M` and the ground,
+        :meth:`altitude_deficit`, divided by the reduced chi-square at ``h0``
+        where that exceeds 1; ``found``: mover ``j``'s, already computed).  Where ``Lambda_jk`` is within the integrity
+        margin ``ln(1/risk)`` (:func:`~dtrack.backend.integrity.unresolved_margin`)
+        mover ``k`` may be the drone as well: a reason.  The ratio air vs ground
+        (:func:`choose_primary`) assumes every other mover is on the ground; a
+        second drone near the site's altitude, or a mover whose height the
+        geometry does not show, is not (issue 10, two-drones seed 11: the
+        second drone's track, 0.5 m above the site's altitude, was taken,
+        trusted, against the drone's, 6.1 better explained on the ground).
+        """
+        if self.dim != 2:
+            return []
+        margin = unresolved_margin()
+
+        def deficit(i, known=None):
+            got = known or self.altitude_deficit(i, ground=True)
+            if got is None:
+                return None, None
+            return got["altitude_deficit"] / max(got["reduced_chi_square_at_site_altitude"], 1.0), got
+
+        d_j, _ = deficit(j, found)
+        if d_j is None:
+            return []
+        out = []
+        for k, mv in enumerate(self.movers):
+            if k == j:
                 continue
-            costs = {h0: at_h0.cost}
-            for dh in ALTITUDE_OFFSETS_M:
-                trial = self.solve(replace(at_h0, altitude_m=h0 + dh), rows)
-                if trial is not None:
-                    costs[h0 + dh] = trial.cost
-            best_h = min(costs, key=costs.get)
-            mv.evidence = {**mv.evidence, "altitude_deficit": float(costs[h0] - costs[best_h]),
-                           "best_altitude_m": float(best_h)}
+            d_k, found = deficit(k)
+            if d_k is not None and d_k - d_j <= margin:
+                out.append(f"target {mv.target} may be the drone as well: at the site's altitude its cost exceeds "
+                           f"its best (at {found['best_altitude_m']:.1f} m) by {d_k:.1f}, the drone's "
+                           f"(target {self.movers[j].target}) by {d_j:.1f}; their log-likelihood ratio "
+                           f"{d_k - d_j:.1f} is within ln(1/risk) = {margin:.1f}: which mover is the drone is "
+                           "not decided")
+        return out
 
     # ---------------------------------------------------------- integrity
     def integrity(self, j: int) -> list[str]:
@@ -797,6 +869,35 @@ class MultiTracker:
             self.height_evidence()
         return doubts
 
+    def primary_altitude_doubts(self, j: int, found: dict | None = None) -> list[str]:
+        """Whether the drone's track (mover ``j``) is one of a mover at the site's altitude
+        (2-D sites; 3-D: no doubt).
+
+        Its altitude deficit (:meth:`altitude_deficit`, the ground included; ``found``: already
+        computed on the current association), divided by the reduced
+        chi-square at the site's altitude where that exceeds 1, against the
+        integrity margin ``ln(1/risk)``
+        (:func:`~dtrack.backend.integrity.unresolved_margin`): a larger one
+        says the data put this mover at another altitude, i.e. it is not the
+        drone the site describes (a second drone at its own altitude, the
+        echoes of two drones mixed; issue 10, two-drones seed 14: the only
+        track followed the second drone, 3 m better explained above the site's
+        altitude by 9.9, and was trusted).
+        """
+        if self.dim != 2:
+            return []
+        found = found or self.altitude_deficit(j, ground=True)
+        if found is None:
+            return [f"the drone's track (target {self.movers[j].target}) cannot be solved at the site's altitude"]
+        margin = unresolved_margin()
+        deficit = found["altitude_deficit"] / max(found["reduced_chi_square_at_site_altitude"], 1.0)
+        if deficit <= margin:
+            return []
+        return [f"the drone's track (target {self.movers[j].target}) is explained better at "
+                f"{found['best_altitude_m']:.1f} m than at the site's altitude ({self.site.target_altitude_m:g} m), "
+                f"by {deficit:.1f} (more than ln(1/risk) = {margin:.1f}): it is not the track of a mover flying "
+                "at the site's altitude (another mover, or the echoes of several)"]
+
     def result(self, timings) -> MultiResult:
         tracks, targets = {}, []
         for j, mv in enumerate(self.movers):
@@ -825,10 +926,16 @@ class MultiTracker:
                 unchecked.append(f"from {a:.1f} to {b:.1f} s, at an end of the drone's track, it rests on {n} "
                                  "receivers' Dopplers (none redundant: it fits them whatever its course, so no "
                                  "test checks it there)")
+        altitude, alternatives = [], []
+        if j_primary is not None and self.dim == 2:
+            found = self.altitude_deficit(j_primary, ground=True)
+            altitude = self.primary_altitude_doubts(j_primary, found)
+            alternatives = self.drone_alternatives(j_primary, found)
         owner_ids = np.array([self.movers[o].target if o >= 0 else -1 for o in self.owner], dtype=int)
         info = {"targets": targets, "primary": primary, "primary_reason": reason, "primary_decided": decided,
                 "primary_integrity": integrity, "primary_crossings": list(self.crossing_doubts),
-                "primary_unchecked": unchecked,
+                "primary_unchecked": unchecked, "primary_altitude": altitude,
+                "primary_alternatives": alternatives,
                 "crossing_swaps": self.crossing_swaps,
                 "births": self.births,
                 "false_alarms": int((self.owner < 0).sum()), "detections": int(len(self.det)),
