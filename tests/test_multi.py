@@ -304,6 +304,9 @@ def test_multi_trust_names_each_doubt():
     assert not ok and doubt in why and any("not decided" in w for w in why)
     ok, why = MultiResult(Tracks({}, None), np.zeros(0, int), [], clean).trust(config)
     assert not ok
+    for key in ("primary_altitude", "primary_alternatives", "primary_unchecked"):
+        ok, why = MultiResult(tracks, np.zeros(0, int), [], {**clean, key: [f"a {key} doubt"]}).trust(config)
+        assert not ok and why == [f"a {key} doubt"]
 
 
 def test_unchecked_spans_where_a_track_rests_on_two_receivers():
@@ -329,21 +332,29 @@ def test_unchecked_spans_where_a_track_rests_on_two_receivers():
     assert unchecked_spans(t_s[rx == "rx1"], rx[rx == "rx1"], ids, 0.0, 10.0, 0.05, 3, 0.4) == []
 
 
-def _walker_scene_from_truth(seed, duration_s=10.0):
-    """A drone and a walker (four receivers): the tracker's movers solved from the truth on
-    their own detections, and the scene's true Dopplers."""
+def _scene_from_truth(scene, seed, duration_s=10.0, heights_m=(None, 1.0)):
+    """A scene (four receivers) whose movers the tracker follows with the true association:
+    each solved from its truth on its own detections, at ``heights_m`` (None: the site's
+    altitude), as the tracker's movers; and the scene's true Dopplers."""
     from dtrack.backend.multi import MultiConfig, MultiTracker, Mover
-    site, movers, rng = make_scene("walker", seed, layout="four-receivers", duration_s=duration_s)
+    site, movers, rng = make_scene(scene, seed, layout="four-receivers", duration_s=duration_s)
     det, src = simulate_detections(site, movers, rng, duration_s)
     mt = MultiTracker(site, det, BackendConfig(mode="batch"), MultiConfig())
     truths = truths_of(movers)
     solved = []
-    for m, alt in ((0, site.target_altitude_m), (1, 1.0)):
+    for m, alt in enumerate(heights_m):
+        alt = site.target_altitude_m if alt is None else alt
         t, p = truths[m].t_s, truths[m].position_m[:, :2]
         x = np.hstack([p, np.gradient(p, t, axis=0)])
         solved.append(mt.solve(Mover(m, alt, np.flatnonzero(src == m), t, x), np.flatnonzero(src == m)))
-    mt.movers, mt.owner, mt.next_id = solved, src.copy(), 2
+    mt.movers, mt.owner, mt.next_id = solved, src.copy(), len(solved)
     return site, movers, det, src, mt, truths
+
+
+def _walker_scene_from_truth(seed, duration_s=10.0):
+    """A drone and a walker (four receivers): the tracker's movers solved from the truth on
+    their own detections, and the scene's true Dopplers."""
+    return _scene_from_truth("walker", seed, duration_s)
 
 
 def _drone_p90_m(mover, truth):
@@ -519,3 +530,36 @@ def test_capture_spectrograms_colour_echoes_by_track(tmp_path):
             assert np.mean(hits) > 0.8, (rid, np.mean(hits), len(hits))
             checked += 1
     assert checked >= 2
+
+
+def test_drone_track_not_at_the_site_altitude_is_doubted():
+    """Issue 10's overconfidence, two-drones seed 14: the one track followed the second drone, which
+    flies 4 m below the site's altitude, and was trusted.  The drone's track must be one of a mover
+    at the site's altitude: built from a drone and a walker (15 s, true association), the drone's
+    track raises no doubt, the walker's, solved at the site's altitude as if it were the drone's,
+    is explained better at the height nearest its true one (the ground, 1 m, against 1.2 m true)
+    and is doubted.  The walker is ruled out as the drone, so no alternative is named."""
+    site, movers, det, src, mt, truths = _scene_from_truth("walker", 0, 15.0, (None, None))
+    drone = mt.altitude_deficit(0, ground=True)
+    assert mt.primary_altitude_doubts(0, drone) == []
+    walker = mt.altitude_deficit(1, ground=True)
+    true_z = float(np.mean(truths[1].position_m[:, 2]))
+    heights = [site.target_altitude_m + dh for dh in (0.0, -3.0, -1.5, 1.5, 3.0)] + [mt.multi.ground_height_m]
+    assert walker["best_altitude_m"] == min(heights, key=lambda h: abs(h - true_z))
+    why = mt.primary_altitude_doubts(1, walker)
+    assert len(why) == 1 and "explained better at 1.0 m" in why[0]
+    assert mt.drone_alternatives(0, drone) == []
+
+
+def test_two_drones_near_one_altitude_leave_the_drone_undecided():
+    """Issue 10, two-drones seeds 11 and 19: the second drone's track was taken for the drone and
+    trusted, because only the drone had to be better explained in the air than at the ground.
+    Two drones 4 m apart in altitude (seed 14, 15 s, true association, both tracked at the site's
+    altitude): over 15 s their Dopplers barely show the height, each is nearly as well explained
+    at the site's altitude as at its best, so the other drone is named as an alternative: which
+    one is the drone is not decided."""
+    site, movers, det, src, mt, truths = _scene_from_truth("two-drones", 14, 15.0, (None, None))
+    z = [float(np.mean(truths[m].position_m[:, 2])) for m in (0, 1)]
+    assert abs(z[0] - site.target_altitude_m) < 1e-9 and abs(z[1] - z[0]) > 3.0
+    why = mt.drone_alternatives(0)
+    assert len(why) == 1 and why[0].startswith("target 1 may be the drone as well")
