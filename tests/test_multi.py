@@ -311,25 +311,37 @@ def test_multi_trust_names_each_doubt():
 
 def test_unchecked_spans_where_a_track_rests_on_two_receivers():
     """Four receivers 0-5 s, two (rx1, rx2) 5-8 s, one 8-10 s: a 2-D track is exactly determined
-    by two receivers (nothing checks it) from about 5 to 8 s; with one it is not determined
-    (it coasts), with four it is checked."""
+    by two receivers (nothing checks it) from about 5 to 8 s, and held by the motion model alone
+    with one (two-drones seed 15: 3 s on one receiver, 16 m off with a sigma of 0.4 m), so the
+    stretch without a redundant Doppler runs from 5 s to the end; with four it is checked."""
     from dtrack.backend.multi import unchecked_spans
     t = np.round(np.arange(0.0, 10.0001, 0.05), 6)
-    t_s, rx = [], []
-    for rid, end in (("rx1", 10.0), ("rx2", 8.0), ("rx3", 5.0), ("rx4", 5.0)):
-        t_s.append(t[t < end - 1e-9]); rx.append(np.full((t < end - 1e-9).sum(), rid))
-    t_s, rx = np.concatenate(t_s), np.concatenate(rx)
     ids = ["rx1", "rx2", "rx3", "rx4"]
+
+    def rows(spans):
+        t_s, rx = [], []
+        for rid, keep in spans.items():
+            t_s.append(t[keep]); rx.append(np.full(keep.sum(), rid))
+        return np.concatenate(t_s), np.concatenate(rx)
+
+    t_s, rx = rows({"rx1": t < 10.0 + 1e-9, "rx2": t < 8.0 - 1e-9, "rx3": t < 5.0 - 1e-9, "rx4": t < 5.0 - 1e-9})
     got = unchecked_spans(t_s, rx, ids, 0.0, 10.0, 0.05, 3, 0.4)
-    assert len(got) == 1 and got[0][2] == 2
-    assert 4.5 <= got[0][0] <= 5.0 and 8.0 <= got[0][1] <= 8.7
-    # inside the track (checked data on both sides) it is not reported with at_ends_s; at the end it is
-    assert unchecked_spans(t_s, rx, ids, 0.0, 10.0, 0.05, 3, 0.4, at_ends_s=1.0) == []
+    assert len(got) == 1 and got[0][2] == 1
+    assert 4.5 <= got[0][0] <= 5.0 and got[0][1] == pytest.approx(10.0, abs=0.06)
+    assert unchecked_spans(t_s, rx, ids, 0.0, 10.0, 0.05, 3, 0.4, at_ends_s=1.0) == got      # at the end
     tail = t_s < 8.0
     got = unchecked_spans(t_s[tail], rx[tail], ids, 0.0, 7.95, 0.05, 3, 0.4, at_ends_s=1.0)
-    assert len(got) == 1 and got[0][1] == pytest.approx(7.95, abs=0.06)
+    assert len(got) == 1 and got[0][2] == 2 and got[0][1] == pytest.approx(7.95, abs=0.06)
     assert unchecked_spans(t_s[t_s < 5.0], rx[t_s < 5.0], ids, 0.0, 4.95, 0.05, 3, 0.4) == []
-    assert unchecked_spans(t_s[rx == "rx1"], rx[rx == "rx1"], ids, 0.0, 10.0, 0.05, 3, 0.4) == []
+    # inside the track (rx3 and rx4 back from 8 s): checked data on both sides, reported only without at_ends_s
+    gap = (t < 5.0 - 1e-9) | (t >= 8.0)
+    t_s, rx = rows({"rx1": t >= 0, "rx2": t >= 0, "rx3": gap, "rx4": gap})
+    got = unchecked_spans(t_s, rx, ids, 0.0, 10.0, 0.05, 3, 0.4)
+    assert len(got) == 1 and got[0][2] == 2 and 4.5 <= got[0][0] <= 5.0 and 8.0 <= got[0][1] <= 8.7
+    assert unchecked_spans(t_s, rx, ids, 0.0, 10.0, 0.05, 3, 0.4, at_ends_s=1.0) == []
+    # one receiver all along: never checked
+    one = unchecked_spans(t_s[rx == "rx1"], rx[rx == "rx1"], ids, 0.0, 10.0, 0.05, 3, 0.4)
+    assert len(one) == 1 and one[0][2] == 1
 
 
 def _scene_from_truth(scene, seed, duration_s=10.0, heights_m=(None, 1.0)):

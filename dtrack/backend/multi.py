@@ -173,7 +173,7 @@ class MultiResult:
         detections where its Dopplers cross another mover's is not clearly
         worse (``primary_crossings``, :meth:`MultiTracker.resolve_crossings`);
         for a second or more at one of its ends the drone's track rests on
-        exactly as many receivers as it needs, none redundant (``primary_unchecked``,
+        fewer receivers than one redundant Doppler needs (``primary_unchecked``,
         :func:`unchecked_spans`); the drone's track is explained better at another altitude than
         the site's (``primary_altitude``, :meth:`MultiTracker.primary_altitude_doubts`); another
         mover is not ruled out as the drone by the margin ``ln(1/risk)``
@@ -923,9 +923,10 @@ class MultiTracker:
             for a, b, n in unchecked_spans(self.det.t_s[rows], self.det.receiver[rows], self.site.receiver_ids,
                                            mv.t_s[0], mv.t_s[-1], self.step_s, self.dim + 1,
                                            self.multi.end_occupancy, at_ends_s=1.0):
-                unchecked.append(f"from {a:.1f} to {b:.1f} s, at an end of the drone's track, it rests on {n} "
-                                 "receivers' Dopplers (none redundant: it fits them whatever its course, so no "
-                                 "test checks it there)")
+                unchecked.append(f"from {a:.1f} to {b:.1f} s, at an end of the drone's track, it rests on "
+                                 f"{n} receiver{'s' if n > 1 else ''}' Dopplers, fewer than the {self.dim + 1} of "
+                                 "one redundant Doppler (it fits them whatever its course, so no test checks it "
+                                 "there)")
         altitude, alternatives = [], []
         if j_primary is not None and self.dim == 2:
             found = self.altitude_deficit(j_primary, ground=True)
@@ -1079,8 +1080,13 @@ def unchecked_spans(t_s, receiver, receiver_ids, t_first_s: float, t_last_s: flo
     Returns
     -------
     list of (first, last, receivers)
-        The stretches with exactly ``need - 1`` receivers (with fewer the
-        track is not determined: it coasts, its covariance growing).
+        The stretches with fewer than ``need`` receivers, and the fewest
+        there.  With fewer than ``need - 1`` the track is not determined by
+        the Dopplers at all: the motion model carries it, and a constant
+        velocity fitted to one receiver's curve can hold a covariance of
+        decimetres while the flight turns (issue 10, two-drones seed 15:
+        the drone's track began on one receiver for 3 s, 16 m off with a
+        sigma of 0.4 m, trusted).
     """
     w = max(int(round(1.0 / step_s)), 1)
     n = int(round((t_last_s - t_first_s) / step_s)) + 1
@@ -1094,9 +1100,10 @@ def unchecked_spans(t_s, receiver, receiver_ids, t_first_s: float, t_last_s: flo
         inside = np.convolve(hits, np.ones(w), mode="valid")        # windows [i, i + w)
         count[:len(inside)] += inside >= occupancy * w
     count = count[:n - w + 1]
-    # exactly determined (need - 1 receivers): the track fits them whatever its course, with
-    # a small covariance; with fewer it is not determined and its covariance grows (coasting)
-    low = count == need - 1
+    # exactly determined (need - 1 receivers): the track fits them whatever its course, with a
+    # small covariance; with fewer the motion model alone holds it, and its covariance need not
+    # grow to show it (two-drones seed 15: 3 s on one receiver, sigma 0.4 m, 16 m off)
+    low = count < need
     out = []
     edges = np.flatnonzero(np.diff(np.r_[0, low.astype(int), 0]))
     for a, b in zip(edges[::2], edges[1::2]):
