@@ -565,7 +565,7 @@ class MultiTracker:
             if deficit is not None:
                 self.movers[j].evidence = {**self.movers[j].evidence, **deficit}
 
-    def altitude_deficit(self, j: int, ground: bool = False) -> dict | None:
+    def altitude_deficit(self, j: int, ground: bool = False, at_least: float | None = None) -> dict | None:
         """Mover ``j``'s altitude deficit ``c(h0) - min_h c(h)`` over ``h = h0`` and
         ``h0 +`` :data:`ALTITUDE_OFFSETS_M` (and the ground, ``ground_height_m``, when ``ground``;
         2-D sites; cost units, >= 0), the altitude of that minimum, and the reduced chi-square of
@@ -575,21 +575,32 @@ class MultiTracker:
         ``2 deficit`` is about chi-square with one degree of freedom (the
         altitude is one more parameter), while a track of a mover at another
         altitude, or of echoes of several, is explained better elsewhere.
+
+        ``at_least`` (with ``ground``): when ``c(h0) - c(ground)``, divided by
+        the reduced chi-square where that exceeds 1, is already above it, the
+        other heights are not solved (the deficit can only be larger); the
+        result then has ``lower_bound`` true.
         """
         h0 = float(self.site.target_altitude_m)
         mv, rows = self.movers[j], np.flatnonzero(self.owner == j)
         at_h0 = self.solve(replace(mv, altitude_m=h0), rows)
         if at_h0 is None:
             return None
+        s2 = float(at_h0.test.statistic / max(at_h0.test.dof, 1))
         costs = {h0: at_h0.cost}
-        heights = [h0 + dh for dh in ALTITUDE_OFFSETS_M] + ([float(self.multi.ground_height_m)] if ground else [])
+        h_ground = float(self.multi.ground_height_m)
+        heights = ([h_ground] if ground else []) + [h0 + dh for dh in ALTITUDE_OFFSETS_M]
         for h in heights:
             trial = self.solve(replace(at_h0, altitude_m=h), rows)
             if trial is not None:
                 costs[h] = min(trial.cost, costs.get(h, np.inf))
+            if (at_least is not None and h == h_ground and h_ground in costs
+                    and (costs[h0] - costs[h_ground]) / max(s2, 1.0) > at_least):
+                return {"altitude_deficit": float(costs[h0] - costs[h_ground]), "best_altitude_m": h_ground,
+                        "reduced_chi_square_at_site_altitude": s2, "lower_bound": True}
         best_h = min(costs, key=costs.get)
         return {"altitude_deficit": float(costs[h0] - costs[best_h]), "best_altitude_m": float(best_h),
-                "reduced_chi_square_at_site_altitude": float(at_h0.test.statistic / max(at_h0.test.dof, 1))}
+                "reduced_chi_square_at_site_altitude": s2}
 
     def drone_alternatives(self, j: int, found: dict | None = None) -> list[str]:
         """Other movers that the data do not rule out as the drone (2-D sites; 3-D: none).
@@ -618,8 +629,8 @@ class MultiTracker:
             return []
         margin = unresolved_margin()
 
-        def deficit(i, known=None):
-            got = known or self.altitude_deficit(i, ground=True)
+        def deficit(i, known=None, at_least=None):
+            got = known or self.altitude_deficit(i, ground=True, at_least=at_least)
             if got is None:
                 return None, None
             return got["altitude_deficit"] / max(got["reduced_chi_square_at_site_altitude"], 1.0), got
@@ -631,7 +642,7 @@ class MultiTracker:
         for k, mv in enumerate(self.movers):
             if k == j:
                 continue
-            d_k, found = deficit(k)
+            d_k, found = deficit(k, at_least=d_j + margin)     # a ground mover is ruled out at once
             if d_k is not None and d_k - d_j <= margin:
                 out.append(f"target {mv.target} may be the drone as well: at the site's altitude its cost exceeds "
                            f"its best (at {found['best_altitude_m']:.1f} m) by {d_k:.1f}, the drone's "
