@@ -261,7 +261,8 @@ def main(argv=None):
     p.add_argument("--seeds", type=int, default=50)
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--seed-list", default=None,
-                   help="comma-separated seeds to run instead of --first-seed/--seeds (e.g. the runs a change is about)")
+                   help="comma-separated seeds to run instead of --first-seed/--seeds "
+                        "(e.g. the runs a change is about)")
     p.add_argument("--scenes", default=",".join(SCENES))
     p.add_argument("--duration-s", type=float, default=20.0)
     p.add_argument("--layout", default="paper")
