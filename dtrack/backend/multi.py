@@ -934,10 +934,10 @@ class MultiTracker:
             for a, b, n in unchecked_spans(self.det.t_s[rows], self.det.receiver[rows], self.site.receiver_ids,
                                            mv.t_s[0], mv.t_s[-1], self.step_s, self.dim + 1,
                                            self.multi.end_occupancy, at_ends_s=1.0):
-                unchecked.append(f"from {a:.1f} to {b:.1f} s, at an end of the drone's track, it rests on "
-                                 f"{n} receiver{'s' if n > 1 else ''}' Dopplers, fewer than the {self.dim + 1} of "
-                                 "one redundant Doppler (it fits them whatever its course, so no test checks it "
-                                 "there)")
+                whose = "1 receiver's" if n == 1 else f"{n} receivers'"
+                unchecked.append(f"from {a:.1f} to {b:.1f} s, at an end of the drone's track, it rests on {whose} "
+                                 f"Dopplers, fewer than the {self.dim + 1} of one redundant Doppler (it fits them "
+                                 "whatever its course, so no test checks it there)")
         altitude, alternatives = [], []
         if j_primary is not None and self.dim == 2:
             found = self.altitude_deficit(j_primary, ground=True)
