@@ -173,8 +173,12 @@ class MultiResult:
         detections where its Dopplers cross another mover's is not clearly
         worse (``primary_crossings``, :meth:`MultiTracker.resolve_crossings`);
         for a second or more at one of its ends the drone's track rests on
-        exactly as many receivers as it needs, none redundant (``primary_unchecked``,
-        :func:`unchecked_spans`); the track spans fewer than ``config.min_trust_span_s`` seconds.
+        fewer receivers than one redundant Doppler needs (``primary_unchecked``,
+        :func:`unchecked_spans`); the drone's track is explained better at another altitude than
+        the site's (``primary_altitude``, :meth:`MultiTracker.primary_altitude_doubts`); another
+        mover is not ruled out as the drone by the margin ``ln(1/risk)``
+        (``primary_alternatives``, :meth:`MultiTracker.drone_alternatives`); the track
+        spans fewer than ``config.min_trust_span_s`` seconds.
         """
         info = self.info
         if self.tracks.primary is None:
@@ -190,6 +194,8 @@ class MultiResult:
                    for w in info.get("primary_integrity", []))
         why.extend(info.get("primary_crossings", []))
         why.extend(info.get("primary_unchecked", []))
+        why.extend(info.get("primary_altitude", []))
+        why.extend(info.get("primary_alternatives", []))
         span = target["t_last_s"] - target["t_first_s"]
         if span < config.min_trust_span_s:
             why.append(f"too short a track: {span:.1f} s, fewer than {config.min_trust_span_s:g} s")
@@ -555,18 +561,95 @@ class MultiTracker:
         if len(fly) < 2:
             return
         for j in fly:
-            mv, rows = self.movers[j], np.flatnonzero(self.owner == j)
-            at_h0 = self.solve(replace(mv, altitude_m=h0), rows)
-            if at_h0 is None:
+            deficit = self.altitude_deficit(j)
+            if deficit is not None:
+                self.movers[j].evidence = {**self.movers[j].evidence, **deficit}
+
+    def altitude_deficit(self, j: int, ground: bool = False, at_least: float | None = None) -> dict | None:
+        """Mover ``j``'s altitude deficit ``c(h0) - min_h c(h)`` over ``h = h0`` and
+        ``h0 +`` :data:`ALTITUDE_OFFSETS_M` (and the ground, ``ground_height_m``, when ``ground``;
+        2-D sites; cost units, >= 0), the altitude of that minimum, and the reduced chi-square of
+        the solution at ``h0`` (None: it cannot be solved there).
+
+        The site says the drone flies at ``h0``: for the drone's track
+        ``2 deficit`` is about chi-square with one degree of freedom (the
+        altitude is one more parameter), while a track of a mover at another
+        altitude, or of echoes of several, is explained better elsewhere.
+
+        ``at_least`` (with ``ground``): when ``c(h0) - c(ground)``, divided by
+        the reduced chi-square where that exceeds 1, is already above it, the
+        other heights are not solved (the deficit can only be larger); the
+        result then has ``lower_bound`` true.
+        """
+        h0 = float(self.site.target_altitude_m)
+        mv, rows = self.movers[j], np.flatnonzero(self.owner == j)
+        at_h0 = self.solve(replace(mv, altitude_m=h0), rows)
+        if at_h0 is None:
+            return None
+        s2 = float(at_h0.test.statistic / max(at_h0.test.dof, 1))
+        costs = {h0: at_h0.cost}
+        h_ground = float(self.multi.ground_height_m)
+        heights = ([h_ground] if ground else []) + [h0 + dh for dh in ALTITUDE_OFFSETS_M]
+        for h in heights:
+            trial = self.solve(replace(at_h0, altitude_m=h), rows)
+            if trial is not None:
+                costs[h] = min(trial.cost, costs.get(h, np.inf))
+            if (at_least is not None and h == h_ground and h_ground in costs
+                    and (costs[h0] - costs[h_ground]) / max(s2, 1.0) > at_least):
+                return {"altitude_deficit": float(costs[h0] - costs[h_ground]), "best_altitude_m": h_ground,
+                        "reduced_chi_square_at_site_altitude": s2, "lower_bound": True}
+        best_h = min(costs, key=costs.get)
+        return {"altitude_deficit": float(costs[h0] - costs[best_h]), "best_altitude_m": float(best_h),
+                "reduced_chi_square_at_site_altitude": s2}
+
+    def drone_alternatives(self, j: int, found: dict | None = None) -> list[str]:
+        """Other movers that the data do not rule out as the drone (2-D sites; 3-D: none).
+
+        The hypothesis "mover ``j`` is the drone, at the site's altitude ``h0``,
+        and mover ``k`` at whatever height explains it best (the ground, or a
+        second drone's own altitude)" against the one with ``j`` and ``k``
+        exchanged has the log-likelihood ratio
+
+        .. math::
+
+            \\Lambda_{jk} = D_k - D_j, \\qquad D = c(h_0) - \\min_h c(h)
+
+        (each deficit over ``h0 +`` :data:`ALTITUDE_OFFSETS_M` and the ground,
+        :meth:`altitude_deficit`, divided by the reduced chi-square at ``h0``
+        where that exceeds 1; ``found``: mover ``j``'s, already computed).  Where ``Lambda_jk`` is within the integrity
+        margin ``ln(1/risk)`` (:func:`~dtrack.backend.integrity.unresolved_margin`)
+        mover ``k`` may be the drone as well: a reason.  The ratio air vs ground
+        (:func:`choose_primary`) assumes every other mover is on the ground; a
+        second drone near the site's altitude, or a mover whose height the
+        geometry does not show, is not (issue 10, two-drones seed 11: the
+        second drone's track, 0.5 m above the site's altitude, was taken,
+        trusted, against the drone's, 6.1 better explained on the ground).
+        """
+        if self.dim != 2:
+            return []
+        margin = unresolved_margin()
+
+        def deficit(i, known=None, at_least=None):
+            got = known or self.altitude_deficit(i, ground=True, at_least=at_least)
+            if got is None:
+                return None, None
+            return got["altitude_deficit"] / max(got["reduced_chi_square_at_site_altitude"], 1.0), got
+
+        d_j, _ = deficit(j, found)
+        if d_j is None:
+            return []
+        out = []
+        for k, mv in enumerate(self.movers):
+            if k == j:
                 continue
-            costs = {h0: at_h0.cost}
-            for dh in ALTITUDE_OFFSETS_M:
-                trial = self.solve(replace(at_h0, altitude_m=h0 + dh), rows)
-                if trial is not None:
-                    costs[h0 + dh] = trial.cost
-            best_h = min(costs, key=costs.get)
-            mv.evidence = {**mv.evidence, "altitude_deficit": float(costs[h0] - costs[best_h]),
-                           "best_altitude_m": float(best_h)}
+            d_k, found = deficit(k, at_least=d_j + margin)     # a ground mover is ruled out at once
+            if d_k is not None and d_k - d_j <= margin:
+                out.append(f"target {mv.target} may be the drone as well: at the site's altitude its cost exceeds "
+                           f"its best (at {found['best_altitude_m']:.1f} m) by {d_k:.1f}, the drone's "
+                           f"(target {self.movers[j].target}) by {d_j:.1f}; their log-likelihood ratio "
+                           f"{d_k - d_j:.1f} is within ln(1/risk) = {margin:.1f}: which mover is the drone is "
+                           "not decided")
+        return out
 
     # ---------------------------------------------------------- integrity
     def integrity(self, j: int) -> list[str]:
@@ -797,6 +880,35 @@ class MultiTracker:
             self.height_evidence()
         return doubts
 
+    def primary_altitude_doubts(self, j: int, found: dict | None = None) -> list[str]:
+        """Whether the drone's track (mover ``j``) is one of a mover at the site's altitude
+        (2-D sites; 3-D: no doubt).
+
+        Its altitude deficit (:meth:`altitude_deficit`, the ground included; ``found``: already
+        computed on the current association), divided by the reduced
+        chi-square at the site's altitude where that exceeds 1, against the
+        integrity margin ``ln(1/risk)``
+        (:func:`~dtrack.backend.integrity.unresolved_margin`): a larger one
+        says the data put this mover at another altitude, i.e. it is not the
+        drone the site describes (a second drone at its own altitude, the
+        echoes of two drones mixed; issue 10, two-drones seed 14: the only
+        track followed the second drone, 3 m better explained above the site's
+        altitude by 9.9, and was trusted).
+        """
+        if self.dim != 2:
+            return []
+        found = found or self.altitude_deficit(j, ground=True)
+        if found is None:
+            return [f"the drone's track (target {self.movers[j].target}) cannot be solved at the site's altitude"]
+        margin = unresolved_margin()
+        deficit = found["altitude_deficit"] / max(found["reduced_chi_square_at_site_altitude"], 1.0)
+        if deficit <= margin:
+            return []
+        return [f"the drone's track (target {self.movers[j].target}) is explained better at "
+                f"{found['best_altitude_m']:.1f} m than at the site's altitude ({self.site.target_altitude_m:g} m), "
+                f"by {deficit:.1f} (more than ln(1/risk) = {margin:.1f}): it is not the track of a mover flying "
+                "at the site's altitude (another mover, or the echoes of several)"]
+
     def result(self, timings) -> MultiResult:
         tracks, targets = {}, []
         for j, mv in enumerate(self.movers):
@@ -822,13 +934,20 @@ class MultiTracker:
             for a, b, n in unchecked_spans(self.det.t_s[rows], self.det.receiver[rows], self.site.receiver_ids,
                                            mv.t_s[0], mv.t_s[-1], self.step_s, self.dim + 1,
                                            self.multi.end_occupancy, at_ends_s=1.0):
-                unchecked.append(f"from {a:.1f} to {b:.1f} s, at an end of the drone's track, it rests on {n} "
-                                 "receivers' Dopplers (none redundant: it fits them whatever its course, so no "
-                                 "test checks it there)")
+                whose = "1 receiver's" if n == 1 else f"{n} receivers'"
+                unchecked.append(f"from {a:.1f} to {b:.1f} s, at an end of the drone's track, it rests on {whose} "
+                                 f"Dopplers, fewer than the {self.dim + 1} of one redundant Doppler (it fits them "
+                                 "whatever its course, so no test checks it there)")
+        altitude, alternatives = [], []
+        if j_primary is not None and self.dim == 2:
+            found = self.altitude_deficit(j_primary, ground=True)
+            altitude = self.primary_altitude_doubts(j_primary, found)
+            alternatives = self.drone_alternatives(j_primary, found)
         owner_ids = np.array([self.movers[o].target if o >= 0 else -1 for o in self.owner], dtype=int)
         info = {"targets": targets, "primary": primary, "primary_reason": reason, "primary_decided": decided,
                 "primary_integrity": integrity, "primary_crossings": list(self.crossing_doubts),
-                "primary_unchecked": unchecked,
+                "primary_unchecked": unchecked, "primary_altitude": altitude,
+                "primary_alternatives": alternatives,
                 "crossing_swaps": self.crossing_swaps,
                 "births": self.births,
                 "false_alarms": int((self.owner < 0).sum()), "detections": int(len(self.det)),
@@ -972,8 +1091,13 @@ def unchecked_spans(t_s, receiver, receiver_ids, t_first_s: float, t_last_s: flo
     Returns
     -------
     list of (first, last, receivers)
-        The stretches with exactly ``need - 1`` receivers (with fewer the
-        track is not determined: it coasts, its covariance growing).
+        The stretches with fewer than ``need`` receivers, and the fewest
+        there.  With fewer than ``need - 1`` the track is not determined by
+        the Dopplers at all: the motion model carries it, and a constant
+        velocity fitted to one receiver's curve can hold a covariance of
+        decimetres while the flight turns (issue 10, two-drones seed 15:
+        the drone's track began on one receiver for 3 s, 16 m off with a
+        sigma of 0.4 m, trusted).
     """
     w = max(int(round(1.0 / step_s)), 1)
     n = int(round((t_last_s - t_first_s) / step_s)) + 1
@@ -987,9 +1111,10 @@ def unchecked_spans(t_s, receiver, receiver_ids, t_first_s: float, t_last_s: flo
         inside = np.convolve(hits, np.ones(w), mode="valid")        # windows [i, i + w)
         count[:len(inside)] += inside >= occupancy * w
     count = count[:n - w + 1]
-    # exactly determined (need - 1 receivers): the track fits them whatever its course, with
-    # a small covariance; with fewer it is not determined and its covariance grows (coasting)
-    low = count == need - 1
+    # exactly determined (need - 1 receivers): the track fits them whatever its course, with a
+    # small covariance; with fewer the motion model alone holds it, and its covariance need not
+    # grow to show it (two-drones seed 15: 3 s on one receiver, sigma 0.4 m, 16 m off)
+    low = count < need
     out = []
     edges = np.flatnonzero(np.diff(np.r_[0, low.astype(int), 0]))
     for a, b in zip(edges[::2], edges[1::2]):
