@@ -191,6 +191,36 @@ def chain_bandwidth(first, interior, last, upper) -> int:
     return int(max((j - i)[diag & (j >= i)].max(initial=0), (b + j - i)[np.asarray(upper) != 0].max(initial=0)))
 
 
+def chain_patterns(first, interior, last, upper, u: int):
+    """Where a block chain's entries lie in a band of ``u`` (:meth:`BandedInformation.add_chain`).
+
+    Returns
+    -------
+    diag : ndarray, shape (3, u + 1, b)
+        ``first``, ``interior`` and ``last`` in the band rows of a block's ``b`` columns.
+    upper : ndarray, shape (u + 1, b)
+        The link block above the diagonal, in the rows of the next block's columns.
+
+    Raises
+    ------
+    ValueError
+        A nonzero entry lies outside the band (:func:`chain_bandwidth`).
+    """
+    first, interior, last, upper = (np.asarray(m, dtype=float) for m in (first, interior, last, upper))
+    b = first.shape[0]
+    if chain_bandwidth(first, interior, last, upper) > u:
+        raise ValueError("add_chain: the blocks do not fit the band")
+    i, j = np.indices((b, b))
+    on = (j >= i) & (u + i - j >= 0)
+    diag = np.zeros((3, u + 1, b))
+    for t, block in enumerate((first, interior, last)):
+        diag[t, (u + i - j)[on], j[on]] = block[on]
+    up = np.zeros((u + 1, b))
+    inside = u + i - j - b >= 0
+    up[(u + i - j - b)[inside], j[inside]] = upper[inside]
+    return diag, up
+
+
 class _SortedRows:
     """The nonempty rows of a sparse matrix in the order of their first column.
 
@@ -225,6 +255,9 @@ class _SortedRows:
         order = np.argsort(first, kind="stable")
         self.rows, self.first, self.last = full[order], first[order], last[order]
 
+    def __len__(self) -> int:
+        return len(self.rows)
+
     def entries(self, lo: int, hi: int):
         """The entries of sorted rows ``lo:hi``.
 
@@ -244,6 +277,310 @@ class _SortedRows:
         begin = np.cumsum(ln) - ln
         position = np.arange(int(ln.sum())) - np.repeat(begin, ln)
         return rows, np.repeat(np.arange(len(rows)), ln), position, np.repeat(s0, ln) + position
+
+    def gather(self, lo: int, hi: int, merge: bool = False):
+        """Sorted rows ``lo:hi`` as padded arrays (:meth:`BlockRows.gather`; the
+        matrix is canonical, so ``merge`` has nothing to do)."""
+        rows, local, position, at = self.entries(lo, hi)
+        k = int(position.max()) + 1 if len(position) else 1
+        cols = np.repeat(self.first[lo:hi, None], k, axis=1)  # padding: weight 0 at a valid column
+        vals = np.zeros((hi - lo, k))
+        cols[local, position] = self.A.indices[at]
+        vals[local, position] = self.A.data[at]
+        return rows, cols, vals
+
+
+class BlockRows:
+    r"""Rows of a sparse matrix of which each reaches a few blocks of ``size`` columns.
+
+    Row ``rows[i]`` of the matrix holds ``values[i, j, c]`` at column
+    ``states[i, j] size + c`` for every ``c`` with ``present[j, c]``; an
+    absent place is no entry (its value is never read), so it widens
+    neither the band nor the sums.  Two places of a row on the same column
+    are one entry, their values summed.  This is how
+    :meth:`dtrack.backend.graph.Problem.linearize_blocks` hands a whitened
+    Jacobian over: the terms of each Doppler on the states of its window
+    ends, without the columns and row pointers a sparse matrix builds and
+    checks.
+
+    Parameters
+    ----------
+    rows : ndarray of int, shape (r,)
+    states : ndarray of int, shape (r, J)
+    values : ndarray, shape (r, J, size)
+    size : int
+    present : ndarray of bool, shape (J, size), optional
+        All by default.
+    """
+
+    def __init__(self, rows, states, values, size: int, present=None):
+        self.rows = np.asarray(rows)
+        self.states = np.asarray(states)
+        self.values = np.asarray(values, dtype=float)
+        self.size = int(size)
+        J = self.states.shape[1]
+        self.present = np.ones((J, self.size), dtype=bool) if present is None else np.asarray(present, bool)
+        layout = _places(self.present.tobytes(), J, self.size)
+        self._slot, self._comp, used, first_c, last_c, self._twins = layout
+        if len(self.rows) and len(used):
+            base = self.states[:, used] * self.size
+            first = base[:, 0] + first_c[0] if len(used) == 1 else (base + first_c).min(axis=1)
+            last = base[:, -1] + last_c[-1] if len(used) == 1 else (base + last_c).max(axis=1)
+        else:
+            first = last = np.zeros(len(self.rows), dtype=int)
+        if len(first) > 1 and np.any(first[1:] < first[:-1]):
+            self._order = np.argsort(first, kind="stable")
+            first, last = first[self._order], last[self._order]
+        else:
+            self._order = None  # already by first column (a track's Dopplers in time order)
+        self.first, self.last = first, last
+        #: the columns of every row rise along it (the used slots' states strictly, as
+        #: the places within a slot do): a pair of entries is (i <= j) as it stands
+        self.ordered = bool(len(used) < 2 or not len(self.rows)
+                            or np.all(self.states[:, used[1:]] > self.states[:, used[:-1]]))
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    @property
+    def nbytes(self) -> int:
+        return self.rows.nbytes + self.states.nbytes + self.values.nbytes
+
+    def gather(self, lo: int, hi: int, merge: bool = False):
+        """Rows ``lo:hi`` in the order of their first column.
+
+        Parameters
+        ----------
+        merge : bool
+            Sum the places of a row that share a column into the first of
+            them (the others get 0), as a sparse matrix holds one entry per
+            column: what a sum over pairs of entries needs.
+
+        Returns
+        -------
+        rows : ndarray, shape (r,)
+            Their indices in the matrix.
+        cols, vals : ndarray, shape (r, k)
+            Each row's entries, ``k`` the present places.
+        """
+        idx = slice(lo, hi) if self._order is None else self._order[lo:hi]
+        states, values = self.states[idx], self.values[idx]
+        if merge and self._twins:
+            values = values.copy()
+            for j1, j2 in self._twins:
+                same = states[:, j1] == states[:, j2]
+                if same.any():
+                    both = self.present[j1] & self.present[j2]
+                    values[np.ix_(same, [j1], both)] += values[np.ix_(same, [j2], both)]
+                    values[np.ix_(same, [j2], both)] = 0.0
+        cols = states[:, self._slot] * self.size + self._comp
+        return self.rows[idx], cols, values[:, self._slot, self._comp]
+
+    def tocoo(self):
+        """``(rows, cols, vals)`` of every entry (places on one column repeated)."""
+        _, cols, vals = self.gather(0, len(self))
+        rows = self.rows if self._order is None else self.rows[self._order]
+        return np.repeat(rows, cols.shape[1]), cols.ravel(), vals.ravel()
+
+
+@functools.lru_cache(maxsize=64)
+def _places(present: bytes, J: int, size: int):
+    """What :class:`BlockRows` reads off its ``present`` mask (kept per mask): the
+    places in order (slot, column in the block), the slots used, their first and
+    last present columns, and the pairs of slots that share a column when on one state."""
+    mask = np.frombuffer(present, dtype=bool).reshape(J, size)
+    slot, comp = np.nonzero(mask)
+    used = np.flatnonzero(mask.any(axis=1))
+    first_c = mask[used].argmax(axis=1)
+    last_c = size - 1 - mask[used, ::-1].argmax(axis=1)
+    twins = [(j1, j2) for j1 in range(J) for j2 in range(j1 + 1, J) if (mask[j1] & mask[j2]).any()]
+    return slot, comp, used, first_c, last_c, twins
+
+
+class LinkRows:
+    r"""The rows of constant links: ``[B_0 \; B_1]`` on blocks ``k, k + 1`` for
+    ``k = 0 .. N - 2``, the ``b`` rows of link ``k`` at ``row0 + k b`` (the
+    motion factors of a uniform grid, the same at every linearisation).
+
+    In the normal matrix they are a chain of constant blocks
+    (:meth:`BandedInformation.add_chain`), never summed row by row; the
+    leverages and ``A^T y`` read them here.
+    """
+
+    def __init__(self, B0, B1, n_blocks: int, row0: int):
+        self.B0, self.B1 = np.asarray(B0, dtype=float), np.asarray(B1, dtype=float)
+        self.b, self.size = self.B0.shape
+        self.n_blocks = int(n_blocks)
+        self.row0 = int(row0)
+        # row r of a link: its nonzero entries (exact zeros are no entries, as in
+        # the sparse links), padded with weight 0 at its first column
+        both = np.hstack([self.B0, self.B1])  # (b, 2 size)
+        nz = [np.flatnonzero(row) if np.any(row) else np.zeros(1, dtype=int) for row in both]
+        k = max(len(c) for c in nz) if nz else 1
+        self._offsets = np.array([np.r_[c, np.full(k - len(c), c[0])] for c in nz]).reshape(self.b, k)
+        self._vals = np.array([np.r_[row[c], np.zeros(k - len(c))] for row, c in zip(both, nz)]).reshape(self.b, k)
+        self._patterns = {}  # band width -> chain_patterns
+
+    def __len__(self) -> int:
+        return max(self.n_blocks - 1, 0) * self.b
+
+    @property
+    def first(self) -> np.ndarray:
+        """Each row's first column (made when asked: a long track's would be megabytes kept)."""
+        k = np.repeat(np.arange(max(self.n_blocks - 1, 0)) * self.size, self.b)
+        return k + np.tile(self._offsets.min(axis=1), max(self.n_blocks - 1, 0))
+
+    @property
+    def last(self) -> np.ndarray:
+        k = np.repeat(np.arange(max(self.n_blocks - 1, 0)) * self.size, self.b)
+        return k + np.tile(self._offsets.max(axis=1), max(self.n_blocks - 1, 0))
+
+    @property
+    def nbytes(self) -> int:
+        return 0
+
+    def chain(self):
+        """The blocks of ``L^T L`` (:meth:`BandedInformation.add_chain`'s arguments)."""
+        B0, B1 = self.B0, self.B1
+        return B0.T @ B0, B0.T @ B0 + B1.T @ B1, B1.T @ B1, B0.T @ B1
+
+    @functools.cached_property
+    def chain_bandwidth(self) -> int:
+        return chain_bandwidth(*self.chain()) if self.n_blocks > 1 else 0
+
+    def add_to(self, info: "BandedInformation") -> None:
+        """Add ``L^T L`` to the band, in place (the blocks' places kept per band width)."""
+        if self.n_blocks < 2:
+            return
+        if info.u not in self._patterns:
+            self._patterns[info.u] = chain_patterns(*self.chain(), info.u)
+        info.add_chain_patterns(*self._patterns[info.u])
+
+    def gather(self, lo: int, hi: int, merge: bool = False):
+        """As :meth:`BlockRows.gather`."""
+        i = np.arange(lo, hi)
+        k, r = np.divmod(i, self.b)
+        return self.row0 + i, (k * self.size)[:, None] + self._offsets[r], self._vals[r]
+
+    def residual(self, x) -> np.ndarray:
+        """``L x`` for the blocks ``x`` of shape (N, size), in row order."""
+        x = np.asarray(x, dtype=float).reshape(self.n_blocks, self.size)
+        return (x[:-1] @ self.B0.T + x[1:] @ self.B1.T).ravel()
+
+    def rmatvec_into(self, y, out):
+        """``out += L^T y[rows]`` (``out`` of shape (N size,))."""
+        if self.n_blocks < 2:
+            return
+        yl = np.asarray(y[self.row0:self.row0 + len(self)]).reshape(self.n_blocks - 1, self.b)
+        o = out.reshape(self.n_blocks, self.size)
+        o[:-1] += yl @ self.B0
+        o[1:] += yl @ self.B1
+
+    def tocoo(self):
+        _, cols, vals = self.gather(0, len(self))
+        rows = self.row0 + np.arange(len(self))
+        return np.repeat(rows, cols.shape[1]), cols.ravel(), vals.ravel()
+
+
+class BlockJacobian:
+    """A sparse matrix held as groups of rows on blocks of columns
+    (:class:`BlockRows`, :class:`LinkRows`): what the band sums
+    (:meth:`information`), the gradient (:meth:`rmatvec`) and the leverages
+    (:meth:`BandedCholesky.leverages`) read, with no sparse matrix built.
+
+    Parameters
+    ----------
+    groups : list of BlockRows or LinkRows
+        Each row of the matrix in one group at most (an empty row is zero).
+    shape : (int, int)
+    """
+
+    def __init__(self, groups, shape):
+        self.groups = [g for g in groups if len(g)]
+        self.shape = (int(shape[0]), int(shape[1]))
+
+    @property
+    def nbytes(self) -> int:
+        return sum(g.nbytes for g in self.groups)
+
+    def bandwidth(self) -> int:
+        """``u`` of the module doc over the block rows: the largest column distance
+        within one row (the links' band is their chain's, :func:`chain_bandwidth`)."""
+        return max((int((g.last - g.first).max(initial=0)) for g in self.groups if isinstance(g, BlockRows)),
+                   default=0)
+
+    def information(self, min_bandwidth: int = 0) -> "BandedInformation":
+        """``H = A^T A``, banded: the block rows summed a chunk at a time, the links
+        added as their chain of constant blocks."""
+        u = max(self.bandwidth(), int(min_bandwidth),
+                *(g.chain_bandwidth for g in self.groups if isinstance(g, LinkRows)))
+        info = BandedInformation(np.zeros((u + 1, self.shape[1]), order="F"))
+        for g in self.groups:
+            if isinstance(g, LinkRows):
+                g.add_to(info)
+            else:
+                _sum_rows(info, g)
+        return info
+
+    def rmatvec(self, y) -> np.ndarray:
+        """``A^T y``."""
+        y = np.asarray(y, dtype=float)
+        out = np.zeros(self.shape[1])
+        for g in self.groups:
+            if isinstance(g, LinkRows):
+                g.rmatvec_into(y, out)
+                continue
+            step = _CHUNK_ROWS
+            for lo in range(0, len(g), step):
+                rows, cols, vals = g.gather(lo, min(lo + step, len(g)))
+                out += np.bincount(cols.ravel(), (vals * y[rows, None]).ravel(), minlength=self.shape[1])
+        return out
+
+    def tocsr(self):
+        """The same matrix as ``scipy.sparse.csr_matrix`` (tests, and the solvers that need one)."""
+        parts = [g.tocoo() for g in self.groups]
+        if not parts:
+            return sp.csr_matrix(self.shape)
+        rows, cols, vals = (np.concatenate(p) for p in zip(*parts))
+        return sp.csr_matrix((vals, (rows, cols)), shape=self.shape)
+
+
+@functools.lru_cache(maxsize=None)
+def _pairs(k: int):
+    """``np.triu_indices(k)``, kept (read-only)."""
+    pa, pb = np.triu_indices(k)
+    pa.flags.writeable = pb.flags.writeable = False
+    return pa, pb
+
+
+def _sum_rows(info: "BandedInformation", rows) -> None:
+    """Add ``a^T a`` of every row of ``rows`` (:class:`_SortedRows`, :class:`BlockRows`) to the band, in place.
+
+    Each row ``a`` adds ``a_i a_j`` to ``H_ij`` for every pair ``i <= j`` of
+    its entries; a stretch of rows (by first column) reaches a stretch of
+    columns, whose part of the band is summed by one ``bincount`` over the
+    pairs' places in the band's storage (``ab[u + i - j, j]`` lies at
+    ``u + i - j + j w`` of the flat column-major storage, ``w = u + 1``).
+    """
+    u, w = info.u, info.u + 1
+    flat_ab = info.ab.reshape(-1, order="F")  # a view
+    if not len(rows):
+        return
+    width = int(rows.lengths.max(initial=0)) if isinstance(rows, _SortedRows) else len(rows._slot)
+    step = max(1, min(_CHUNK_ROWS, _CHUNK_PAIRS // max(1, len(_pairs(max(width, 1))[0]))))
+    first = rows.first
+    ordered = getattr(rows, "ordered", False)
+    for lo in range(0, len(first), step):
+        hi = min(lo + step, len(first))
+        _, cols, vals = rows.gather(lo, hi, merge=True)
+        pa, pb = _pairs(cols.shape[1])
+        ci, cj = cols[:, pa], cols[:, pb]
+        # (block rows whose states rise along the row: the columns do, pairs are (i <= j))
+        i, j = (ci, cj) if ordered else (np.minimum(ci, cj), np.maximum(ci, cj))
+        c0, c1 = int(first[lo]), int(j.max()) + 1
+        place = (u + i - j) + (j - c0) * w
+        flat_ab[c0 * w:c1 * w] += np.bincount(place.ravel(), (vals[:, pa] * vals[:, pb]).ravel(),
+                                              minlength=(c1 - c0) * w)
 
 
 #: Row pairs summed into the band at a time (:meth:`BandedInformation.from_jacobian`):
@@ -284,30 +621,10 @@ class BandedInformation:
         if n < A.shape[1]:
             A = A[:, :n]  # (free clock offsets' columns: short tracks)
         rows = _SortedRows(A, rows)
-        A = rows.A
         u = max(int((rows.last - rows.first).max(initial=0)), int(min_bandwidth))
-        w = u + 1
-        ab = np.zeros((w, n), order="F")  # LAPACK's layout: no hidden copy in the factorisation
-        flat_ab = ab.reshape(-1, order="F")  # a view: entry (u + i - j, j) at u + i - j + j w
-        width = int(rows.lengths.max(initial=0))
-        ia, ib = np.triu_indices(width)
-        step = max(1, min(_CHUNK_ROWS, _CHUNK_PAIRS // max(1, len(ia))))
-        for lo in range(0, len(rows.rows), step):
-            hi = min(lo + step, len(rows.rows))
-            _, local, position, at = rows.entries(lo, hi)
-            k = int(position.max()) + 1
-            cols = np.repeat(rows.first[lo:hi, None], k, axis=1)  # padding: weight 0 at a valid column
-            vals = np.zeros((hi - lo, k))
-            cols[local, position] = A.indices[at]
-            vals[local, position] = A.data[at]
-            pa, pb = np.triu_indices(k)
-            ci, cj = cols[:, pa], cols[:, pb]
-            i, j = np.minimum(ci, cj), np.maximum(ci, cj)
-            c0, c1 = int(rows.first[lo]), int(j.max()) + 1
-            place = (u + i - j) + (j - c0) * w
-            flat_ab[c0 * w:c1 * w] += np.bincount(place.ravel(), (vals[:, pa] * vals[:, pb]).ravel(),
-                                                  minlength=(c1 - c0) * w)
-        return cls(ab)
+        info = cls(np.zeros((u + 1, n), order="F"))  # LAPACK's layout: no hidden copy in the factorisation
+        _sum_rows(info, rows)
+        return info
 
     def add_chain(self, first, interior, last, upper) -> "BandedInformation":
         r"""Add a block-tridiagonal matrix of constant blocks, in place.
@@ -322,22 +639,23 @@ class BandedInformation:
         ValueError
             A nonzero entry lies outside the band (:func:`chain_bandwidth`).
         """
-        first, interior, last, upper = (np.asarray(m, dtype=float) for m in (first, interior, last, upper))
-        b = first.shape[0]
+        return self.add_chain_patterns(*chain_patterns(first, interior, last, upper, self.u))
+
+    def add_chain_patterns(self, diag, upper) -> "BandedInformation":
+        """:meth:`add_chain` from the blocks' places in the band (:func:`chain_patterns`)."""
+        b = diag.shape[2]
         nb = self.n // b
-        if nb * b != self.n or chain_bandwidth(first, interior, last, upper) > self.u:
+        if nb * b != self.n or diag.shape[1] != self.u + 1:
             raise ValueError("add_chain: the blocks do not fit the band")
         if nb < 2:
             return self  # one block: no link
-        u = self.u
-        for i in range(b):
-            for j in range(i, b):
-                vals = np.full(nb, interior[i, j])
-                vals[0], vals[-1] = first[i, j], last[i, j]
-                self.ab[u + i - j, j::b] += vals
-            for j in range(b):
-                if upper[i, j] != 0:
-                    self.ab[u + i - j - b, b + j::b] += upper[i, j]
+        # block k's columns k b .. k b + b - 1 (a view: the column axis split); no entry of the
+        # band gets both a diagonal block's and a link's number, so the sums are the entry-wise ones
+        ab = self.ab.T.reshape(nb, b, self.u + 1)  # (block, column in it, band row); contiguous for LAPACK's layout
+        ab[0] += diag[0].T
+        ab[1:-1] += diag[1].T[None]
+        ab[-1] += diag[2].T
+        ab[1:] += upper.T[None]
         return self
 
     def diagonal(self) -> np.ndarray:
@@ -527,7 +845,7 @@ class BandedCholesky:
 
         Parameters
         ----------
-        A : scipy.sparse matrix, shape (rows, >= n)
+        A : scipy.sparse matrix or BlockJacobian, shape (rows, >= n)
             Only its first ``n`` columns are read (a row reaching further is
             an error).
         block : int, optional
@@ -544,32 +862,31 @@ class BandedCholesky:
         ValueError
             A row spans more than ``u + 1`` columns or reaches past ``n``.
         """
-        sorted_rows = _SortedRows(A)
-        A = sorted_rows.A
+        sources = A.groups if isinstance(A, BlockJacobian) else [_SortedRows(A)]
         lev = np.zeros(A.shape[0])
-        if not len(sorted_rows.rows):
+        sources = [r for r in sources if len(r)]
+        if not sources:
             return lev
         n, u = self.n, self.u
-        if int((sorted_rows.last - sorted_rows.first).max()) > u or int(sorted_rows.last.max()) >= n:
+        if (max(int((r.last - r.first).max()) for r in sources) > u
+                or max(int(r.last.max()) for r in sources) >= n):
             raise ValueError("leverages: a row of A reaches outside the band of its information")
         block = 4 * -(-(u + 1) // 4) if block is None else max(1, int(block))
         # the sorted rows of each step: [bounds[i], bounds[i + 1]) for the step at i block
-        bounds = np.searchsorted(sorted_rows.first, np.arange(0, n + block, block))
+        edges = np.arange(0, n + block, block)
+        bounds = [np.searchsorted(r.first, edges) for r in sources]
         with one_blas_thread():
             for start, c, sigma in self.windows(block, scaled=False):
-                lo, hi = bounds[start // block], bounds[start // block + 1]
-                if lo == hi:
-                    continue
-                rows, local, position, at = sorted_rows.entries(lo, hi)
-                # each row's entries padded to the longest (weight 0 at the window's first index)
-                k = int(position.max()) + 1
-                cols = np.zeros((len(rows), k), dtype=np.intp)
-                vals = np.zeros((len(rows), k))
-                cols[local, position] = A.indices[at] - start
-                vals[local, position] = A.data[at]
-                vals *= self.scale[start + cols]  # a_i D^{-1/2}: the window is of H_s^{-1}
-                W = sigma[cols[:, :, None], cols[:, None, :]]  # each row's k x k of the window
-                lev[rows] = (np.einsum("rab,rb->ra", W, vals) * vals).sum(axis=1)
+                for r, bd in zip(sources, bounds):
+                    lo, hi = bd[start // block], bd[start // block + 1]
+                    if lo == hi:
+                        continue
+                    # each row's entries (padded with weight 0 at a column of the row)
+                    rows, cols, vals = r.gather(lo, hi)
+                    cols = cols - start
+                    vals = vals * self.scale[start + cols]  # a_i D^{-1/2}: the window is of H_s^{-1}
+                    W = sigma[cols[:, :, None], cols[:, None, :]]  # each row's k x k of the window
+                    lev[rows] = (np.einsum("rab,rb->ra", W, vals) * vals).sum(axis=1)
         return lev
 
     def diagonal_blocks(self, size: int, blocks=None) -> np.ndarray:

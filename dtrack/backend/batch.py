@@ -35,7 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from dtrack.backend.banded import (BandedInformation, SingularInformation, release_freed_memory,
+from dtrack.backend.banded import (BandedInformation, BlockJacobian, SingularInformation, release_freed_memory,
                                    single_threaded_blas)
 from dtrack.backend.graph import Problem
 from dtrack.backend.slices import drain, lm_units
@@ -104,7 +104,8 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
     if not np.all(np.isfinite(x)):
         raise NumericalError(f"Levenberg-Marquardt: the start holds non-finite states "
                              f"({int((~np.isfinite(x)).any(axis=1).sum())} of {len(x)})")
-    A, b, cost = problem.linearize(x, priors)
+    linearize = _linearizer(problem)
+    A, b, cost = linearize(x, priors)
     yield units
     if not np.isfinite(cost):
         raise NumericalError("Levenberg-Marquardt: the cost at the start is not finite")
@@ -116,7 +117,7 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
         system = _NormalEquations(A, problem)
         if it == 1:
             release_freed_memory(system.nbytes)  # a long track: big arrays unmapped when freed from now on
-        g = A.T @ b
+        g = system.gradient(b)
         del A  # (the system holds it)
         diag = system.diagonal() + 1e-9
         accepted = False
@@ -147,9 +148,16 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
         if decrease < relative_tol or step < 1e-7 * (1 + np.abs(x).max()):
             converged = True
             break
-        A, b, cost = problem.linearize(x, priors)
+        A, b, cost = linearize(x, priors)
         yield units
     return Solution(x, cost, initial, it, converged)
+
+
+def _linearizer(problem: Problem):
+    """The linearisation the solvers use: block rows where the information is
+    banded (:meth:`Problem.linearize_blocks`: no sparse matrix built), the
+    sparse Jacobian where free clock offsets couple every state."""
+    return problem.linearize if problem.n_clock else problem.linearize_blocks
 
 
 class _NormalEquations:
@@ -174,11 +182,16 @@ class _NormalEquations:
             self._band = problem.information(A)
             self._diagonal = self._band.diagonal()
         #: what it holds (the Jacobian and the band or the sparse H), bytes
-        self.nbytes = A.data.nbytes + A.indices.nbytes + A.indptr.nbytes + (
-            self._band.ab.nbytes if self._band is not None else self._H.data.nbytes + self._H.indices.nbytes)
+        self.nbytes = (A.nbytes if isinstance(A, BlockJacobian) else A.data.nbytes + A.indices.nbytes
+                       + A.indptr.nbytes) + (self._band.ab.nbytes if self._band is not None
+                                             else self._H.data.nbytes + self._H.indices.nbytes)
 
     def diagonal(self) -> np.ndarray:
         return self._diagonal
+
+    def gradient(self, b) -> np.ndarray:
+        """``A^T b``."""
+        return self._A.rmatvec(b) if isinstance(self._A, BlockJacobian) else self._A.T @ b
 
     def solve_damped(self, damping, rhs) -> np.ndarray:
         """``(H + diag(damping))^{-1} rhs``; raises LinAlgError or RuntimeError when singular."""
@@ -369,7 +382,7 @@ def marginal_covariances(problem: Problem, x, *, priors=(), states=None, with_cl
         ``H`` is not positive definite: the data do not determine the track
         (the message gives the time where the elimination failed).
     """
-    A, _, _ = problem.linearize(x, priors)
+    A, _, _ = _linearizer(problem)(x, priors)
     s, n = problem.state_size, problem.n_states
     nx, nc = n * s, problem.n_clock
     H_xc = H_cc = None

@@ -230,10 +230,10 @@ def row_leverages(problem: Problem, x, priors=()) -> tuple[np.ndarray, np.ndarra
     """
     if problem.n_clock:
         raise ValueError("row_leverages: a problem with free clock offsets is not banded")
-    A, b, _ = problem.linearize(x, priors)
+    A, b, _ = problem.linearize_blocks(x, priors)
     chol = problem.information(A).cholesky(overwrite=True)
     lev = chol.leverages(A)
-    freed = chol.cb.nbytes + A.data.nbytes + A.indices.nbytes
+    freed = chol.cb.nbytes + A.nbytes
     del chol, A
     release_freed_memory(freed)
     return lev, b

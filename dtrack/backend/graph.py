@@ -54,7 +54,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from dtrack import geometry
-from dtrack.backend.banded import BandedInformation, chain_bandwidth
+from dtrack.backend.banded import BandedInformation, BlockJacobian, BlockRows, LinkRows, chain_bandwidth
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.models import (ConstantVelocity, StateGrid, VerticalMotion, WindowLayout, infer_step_s,
                                    instants_s, layout_windows, make_state_grid, predict_doppler,
@@ -477,17 +477,26 @@ class Problem:
         clock_col[j] = -(np.einsum("ij,ij->i", g_s, dq_s) + np.einsum("ij,ij->i", g_e, dq_e)) / step
         return h - self.doppler_hz[idx], tuple(terms), clock_col, (j, [t[:, :d] for t in t_s + t_e])
 
+    def _motion_links(self) -> LinkRows:
+        """The whitened motion links, ``[B_0 \\; B_1] = R_q [-F \\; I]`` on ``x_k, x_{k+1}``
+        (rows ``m + k 2 d`` of :meth:`linearize`), the same for every link; kept."""
+        if "links" not in self._motion_cache:
+            cov = self.motion.process_covariance(self.grid.step_s, self.dim)
+            # R^T R = Q^{-1}: R = inverse of the transposed lower Cholesky factor.
+            R = np.linalg.inv(np.linalg.cholesky(cov))
+            F = self.motion.transition(self.grid.step_s, self.dim)
+            self._motion_cache["links"] = LinkRows(-R @ F, R, self.n_states, self.n_measurements)
+        return self._motion_cache["links"]
+
     def _motion_system(self):
-        """Constant whitened motion Jacobian (sparse) for all links."""
-        if "A" in self._motion_cache:
-            return self._motion_cache["A"], self._motion_cache["R"]
+        """Constant whitened motion Jacobian (sparse) for all links, and ``R_q``.
+
+        Built for the sparse :meth:`linearize` only (free clock offsets, tests),
+        and not kept: a long track's links are 7 MB, and the banded solvers
+        read them as :class:`~dtrack.backend.banded.LinkRows`."""
+        links = self._motion_links()
+        blk0, blk1, R = links.B0, links.B1, links.B1
         d, s, n = self.dim, self.state_size, self.n_states
-        cov = self.motion.process_covariance(self.grid.step_s, d)
-        # R^T R = Q^{-1}: R = inverse of the transposed lower Cholesky factor.
-        R = np.linalg.inv(np.linalg.cholesky(cov))
-        F = self.motion.transition(self.grid.step_s, d)
-        blk0 = -R @ F  # acting on x_k
-        blk1 = R       # acting on x_{k+1}
         if n > 1:
             # the same entries as one loop over the links would give, built at once
             # (a loop of small arrays per link was most of a long flight's linearisation)
@@ -504,7 +513,6 @@ class Problem:
                               shape=((n - 1) * s, n * s))
         else:
             A = sp.csr_matrix((0, n * s))
-        self._motion_cache["A"], self._motion_cache["R"], self._motion_cache["blocks"] = A, R, (blk0, blk1)
         return A, R
 
     def information(self, A) -> BandedInformation:
@@ -522,10 +530,10 @@ class Problem:
         """
         if self.n_clock:
             raise ValueError("Problem.information: free clock offsets couple every state (not banded)")
+        if isinstance(A, BlockJacobian):
+            return A.information()  # (its links are the chain)
         m, k = self.n_measurements, max(self.n_states - 1, 0) * self.state_size
-        self._motion_system()
-        B0, B1 = self._motion_cache["blocks"]
-        chain = (B0.T @ B0, B0.T @ B0 + B1.T @ B1, B1.T @ B1, B0.T @ B1)
+        chain = self._motion_links().chain()
         rows = np.ones(A.shape[0], dtype=bool)
         rows[m:m + k] = False
         info = BandedInformation.from_jacobian(A, rows=rows, min_bandwidth=chain_bandwidth(*chain))
@@ -552,22 +560,13 @@ class Problem:
         d, s, n = self.dim, self.state_size, self.n_states
         m = self.n_measurements
         nc = self.n_clock
-        err, terms, clock_col, interp = self._all_residuals(x)
-        r = err / self.sigma_hz
-        w, loss = robust_weight_and_loss(r, self.config.robust, self.config.robust_k)
-        scale = np.sqrt(w) / self.sigma_hz
+        terms, clock_col, interp, scale, b_meas, loss = self._whitened(x)
         lay = self.layout
         rows, cols, vals = [], [], []
         comp = np.arange(d)
         offsets = (0, d, 0, d)
         index = (lay.start_index, lay.start_index, lay.end_index, lay.end_index)
-        for role in range(4):
-            if role in (1, 3) and lay.window_s != 0:
-                off = lay.start_offset_s if role == 1 else lay.end_offset_s
-                if not np.any(off):
-                    continue
-            if role >= 2 and lay.window_s == 0:
-                continue
+        for role in self._doppler_roles():
             rows.append(np.repeat(np.arange(m), d))
             cols.append((index[role][:, None] * s + offsets[role] + comp[None]).ravel())
             vals.append((terms[role] * scale[:, None]).ravel())
@@ -590,14 +589,12 @@ class Problem:
         width = n * s + nc
         A_meas = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                                shape=(m, width))
-        b_meas = np.sqrt(w) * r
-        A_mot, R = self._motion_system()
-        flat = x.reshape(-1)
-        b_mot = A_mot @ flat
+        A_mot, _ = self._motion_system()
+        b_mot = self._motion_links().residual(x)
         if nc:
             A_mot = sp.hstack([A_mot, sp.csr_matrix((A_mot.shape[0], nc))], format="csr")
         blocks_A, blocks_b = [A_meas, A_mot], [b_meas, b_mot]
-        cost = float(loss.sum() + 0.5 * b_mot @ b_mot)
+        cost = float(loss + 0.5 * b_mot @ b_mot)
         if nc:
             sc = float(self.config.clock_prior_std_s)
             blocks_A.append(sp.csr_matrix((np.full(nc, 1.0 / sc), (np.arange(nc), n * s + np.arange(nc))),
@@ -605,23 +602,123 @@ class Problem:
             bc = self.clocks[self.free_receivers] / sc
             blocks_b.append(bc)
             cost += 0.5 * float(bc @ bc)
-        for k, mean, cov in priors:
-            Rp = np.linalg.inv(np.linalg.cholesky(np.asarray(cov, dtype=float)))
+        for k, Rp, bp in self._prior_rows(x, priors):
             Ap = sp.csr_matrix((Rp.ravel(), (np.repeat(np.arange(s), s),
                                              np.tile(k * s + np.arange(s), s))), shape=(s, width))
-            bp = Rp @ (x[k] - np.asarray(mean, dtype=float))
             blocks_A.append(Ap)
             blocks_b.append(bp)
             cost += 0.5 * float(bp @ bp)
         return sp.vstack(blocks_A, format="csr"), np.concatenate(blocks_b), cost
+
+    def linearize_blocks(self, x, priors=()):
+        """:meth:`linearize` with the Jacobian as block rows (no free clock offsets).
+
+        The same entries, rows and residuals, as a
+        :class:`~dtrack.backend.banded.BlockJacobian`: each Doppler's terms on
+        the states of its window ends (an interpolated window's on the four
+        states around them), the motion links as their constant blocks
+        (:class:`~dtrack.backend.banded.LinkRows`) and each prior on its
+        state.  The banded solvers read it directly (the band, ``A^T b``, the
+        leverages), so no sparse matrix is built: that was about a third of
+        a small re-solve's time, and on a long track a copy of the Jacobian
+        and of the motion links beside the band.
+
+        Returns
+        -------
+        A : BlockJacobian, shape (rows, n 2 d)
+        b : ndarray, shape (rows,)
+        cost : float
+            As :meth:`linearize`.
+        """
+        if self.n_clock:
+            raise ValueError("Problem.linearize_blocks: free clock offsets couple every state (not banded)")
+        d, s, n = self.dim, self.state_size, self.n_states
+        m = self.n_measurements
+        terms, _, interp, scale, b_meas, loss = self._whitened(x)
+        lay = self.layout
+        # slot 0: the start's state [p, v], slot 1: the end's
+        values = np.empty((m, 2, s))
+        for role in range(4):
+            values[:, role // 2, (role % 2) * d:(role % 2 + 1) * d] = terms[role] * scale[:, None]
+        present = np.zeros((2, s), dtype=bool)
+        for role in self._doppler_roles():
+            present[role // 2, (role % 2) * d:(role % 2 + 1) * d] = True
+        states = np.column_stack([lay.start_index, lay.end_index])
+        rows = np.arange(m)
+        groups = []
+        if interp is not None:
+            j, eight = interp
+            plain = np.ones(m, dtype=bool)
+            plain[j] = False
+            rows, states, values = rows[plain], states[plain], values[plain]
+            # p, v of states a, a+1, b, b+1 (the order of ``eight``)
+            a, e = lay.start_index[j], lay.end_index[j]
+            four = np.empty((len(j), 4, s))
+            for role, term in enumerate(eight):
+                four[:, role // 2, (role % 2) * d:(role % 2 + 1) * d] = term * scale[j, None]
+            groups.append(BlockRows(j, np.column_stack([a, a + 1, e, e + 1]), four, s))
+        groups.insert(0, BlockRows(rows, states, values, s, present))
+        links = self._motion_links()
+        groups.append(links)
+        b_mot = links.residual(x)
+        blocks_b = [b_meas, b_mot]
+        cost = float(loss + 0.5 * b_mot @ b_mot)
+        row = m + len(b_mot)
+        for k, Rp, bp in self._prior_rows(x, priors):
+            groups.append(BlockRows(row + np.arange(s), np.full((s, 1), k), Rp[:, None, :], s))
+            blocks_b.append(bp)
+            cost += 0.5 * float(bp @ bp)
+            row += s
+        return BlockJacobian(groups, (row, n * s)), np.concatenate(blocks_b), cost
+
+    def _whitened(self, x):
+        """The Doppler terms at ``x`` and their whitening (:meth:`linearize`).
+
+        Returns
+        -------
+        terms, clock_col, interp : as :meth:`_all_residuals`
+        scale : ndarray, shape (m,)
+            ``sqrt(w) / sigma``: a row of the whitened Jacobian is the terms times it.
+        b : ndarray, shape (m,)
+            The whitened residuals ``sqrt(w) r``.
+        loss : float
+            ``sum rho(r)``.
+        """
+        err, terms, clock_col, interp = self._all_residuals(x)
+        r = err / self.sigma_hz
+        w, loss = robust_weight_and_loss(r, self.config.robust, self.config.robust_k)
+        return terms, clock_col, interp, np.sqrt(w) / self.sigma_hz, np.sqrt(w) * r, loss.sum()
+
+    def _doppler_roles(self) -> list:
+        """Which terms of :meth:`doppler_residuals` the Jacobian holds (0: ``d/dp_start``,
+        1: ``d/dv_start``, 2: ``d/dp_end``, 3: ``d/dv_end``): a window end's velocity
+        only where some end lies off its state (the term is zero on it), no end
+        for instantaneous Dopplers."""
+        lay = self.layout
+        out = []
+        for role in range(4):
+            if role in (1, 3) and lay.window_s != 0:
+                off = lay.start_offset_s if role == 1 else lay.end_offset_s
+                if not np.any(off):
+                    continue
+            if role >= 2 and lay.window_s == 0:
+                continue
+            out.append(role)
+        return out
+
+    @staticmethod
+    def _prior_rows(x, priors):
+        """Each prior's whitened rows ``(k, R_p, R_p (x_k - mean))``, ``R_p^T R_p = cov^{-1}``."""
+        for k, mean, cov in priors:
+            Rp = np.linalg.inv(np.linalg.cholesky(np.asarray(cov, dtype=float)))
+            yield k, Rp, Rp @ (x[k] - np.asarray(mean, dtype=float))
 
     def cost(self, x, priors=()) -> float:
         """The nonlinear cost at ``x`` without forming Jacobians."""
         err, _ = self.doppler_residuals(x)
         _, loss = robust_weight_and_loss(err / self.sigma_hz, self.config.robust,
                                          self.config.robust_k)
-        A_mot, _ = self._motion_system()
-        b_mot = A_mot @ x.reshape(-1)
+        b_mot = self._motion_links().residual(x)
         cost = float(loss.sum() + 0.5 * b_mot @ b_mot)
         if self.n_clock:
             bc = self.clocks[self.free_receivers] / float(self.config.clock_prior_std_s)
