@@ -4,6 +4,8 @@ Independent references: ``numpy.linalg`` on the dense matrix, SciPy's SuperLU
 on the sparse one (the solver the LM used before), and GTSAM's marginals
 (tests/test_backend_reliability.py)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -225,3 +227,89 @@ def test_lm_step_equals_the_sparse_lu(grid_offsets_s):
         ref = spla.splu(H + sp.diags(damping, format="csc"), permc_spec="COLAMD").solve(-g)
         np.testing.assert_allclose(info.solve_damped(damping, -g), ref, rtol=1e-7,
                                    atol=1e-9 * np.abs(ref).max())
+
+
+def _random_block_rows(rng, n_blocks, size, J, r, span):
+    """Block rows on random nearby states (some rows with two places on one state),
+    random present places, values over four decades."""
+    first = rng.integers(0, n_blocks - span, r)
+    states = np.sort(first[:, None] + rng.integers(0, span + 1, (r, J)), axis=1)
+    values = rng.normal(size=(r, J, size)) * 10.0 ** rng.uniform(-2, 2, (r, 1, 1))
+    present = rng.random((J, size)) < 0.7
+    present[0, 0] = True
+    return banded.BlockRows(rng.permutation(r), states, values, size, present)
+
+
+@pytest.mark.parametrize("J,size,span", [(2, 4, 3), (4, 4, 2), (1, 6, 0), (3, 2, 5)])
+def test_block_rows_equal_their_sparse_matrix(J, size, span, monkeypatch):
+    """Block rows (rows out of order, places sharing a column, absent places) and a
+    chain of constant links: the band, ``A^T y`` and the leverages against the dense
+    computation on the same matrix (``tocsr``, whose entries are checked one by one)."""
+    monkeypatch.setattr(banded, "_CHUNK_PAIRS", 200)  # several chunks of rows
+    rng = np.random.default_rng([J, size, span])
+    n_blocks, r = 30, 90
+    rows = _random_block_rows(rng, n_blocks, size, J, r, span)
+    B0, B1 = rng.normal(size=(size, size)), rng.normal(size=(size, size))
+    B0[0, 1] = B1[1, 0] = 0.0  # exact zeros are no entries
+    links = banded.LinkRows(B0, B1, n_blocks, r)
+    A = banded.BlockJacobian([rows, links], (r + len(links), n_blocks * size))
+    dense = np.zeros(A.shape)
+    for i in range(r):
+        for j in range(J):
+            for c in np.flatnonzero(rows.present[j]):
+                dense[rows.rows[i], rows.states[i, j] * size + c] += rows.values[i, j, c]
+    for k in range(n_blocks - 1):
+        dense[r + k * size:r + (k + 1) * size, k * size:(k + 2) * size] = np.hstack([B0, B1])
+    np.testing.assert_array_equal(A.tocsr().toarray(), dense)
+    H = dense.T @ dense
+    info = A.information()
+    np.testing.assert_allclose(info.toarray(), H, rtol=1e-12, atol=1e-13 * np.abs(H).max())
+    y = rng.normal(size=A.shape[0])
+    np.testing.assert_allclose(A.rmatvec(y), dense.T @ y, rtol=1e-12, atol=1e-12 * np.abs(dense.T @ y).max())
+    info = BandedInformation(info.ab + np.vstack([np.zeros((info.u, info.n)), np.full(info.n, 0.1)]))  # + 0.1 I
+    lev_ref = np.einsum("ij,ji->i", dense, np.linalg.solve(H + 0.1 * np.eye(len(H)), dense.T))
+    np.testing.assert_allclose(info.cholesky().leverages(A), lev_ref, rtol=1e-8, atol=1e-12)
+
+
+@pytest.mark.parametrize("case", ["aligned", "off-grid", "instantaneous", "short windows", "held clocks"])
+def test_block_linearisation_equals_the_sparse_one(case):
+    """``Problem.linearize_blocks`` holds the entries of ``linearize`` one by one, the same
+    residuals and cost (bit for bit: the LM's trial reuses it for ``Problem.cost``), and its
+    band and gradient are the dense ``A^T A`` and ``A^T b``: windows on the states, off them,
+    instantaneous, shorter than a step (both ends on one state), interpolated (clock offsets
+    held); with a prior; a track of one state."""
+    sim = {"off-grid": {"grid_offsets_s": (0.0, 0.013, 0.029, 0.041)},
+           "held clocks": {"clock_offsets_s": (0.0, 0.3, -0.2, 0.1)}}.get(case, {})
+    s, f, rng = Scenario("L", "four-receivers", 3).build()
+    meas, _, _ = simulate_dopplers(s, f, rng, DopplerSimConfig(**sim))
+    meas = meas.select(meas.t_s <= 4.0)
+    window_s = {"instantaneous": 0.0, "short windows": 0.03}.get(case, 0.5)
+    cfg = BackendConfig(robust="huber", window_s=window_s)
+    if case == "held clocks":
+        pr = build_problem(s, meas, cfg, clock_s=np.array([0.0, 0.31, -0.19, 0.08]),
+                           clock_free=[False, True, True, True])
+        pr = replace(pr, clock_free=None, clock_interp=pr.clock_free)
+        assert pr.interpolated.any() and pr.n_clock == 0
+    else:
+        pr = build_problem(s, meas, cfg)
+    if case == "short windows":
+        assert np.any(pr.layout.start_index == pr.layout.end_index)
+    t = pr.grid.t_s
+    x = np.column_stack([f.position_at(t)[:, :2], f.velocity_at(t)[:, :2]])
+    x = x + np.random.default_rng(1).normal(0, [3.0, 3.0, 0.5, 0.5], x.shape)
+    priors = [(3, x[3] + 1.0, np.diag([4.0, 9.0, 1.0, 0.25]))]
+    for problem in (pr, pr.subset(float(pr.grid.t0_s))):
+        xs = x[:problem.n_states]
+        pri = priors if problem.n_states > 3 else ()
+        A1, b1, c1 = problem.linearize(xs, pri)
+        A2, b2, c2 = problem.linearize_blocks(xs, pri)
+        assert A2.shape == A1.shape
+        assert np.abs((A2.tocsr() - A1).toarray()).max(initial=0.0) == 0.0
+        np.testing.assert_array_equal(b2, b1)
+        assert c2 == c1
+        if not pri:
+            assert problem.cost(xs) == c2
+        H = (A1.T @ A1).toarray()
+        np.testing.assert_allclose(problem.information(A2).toarray(), H, rtol=1e-12, atol=1e-13 * np.abs(H).max())
+        g = A1.T @ b1
+        np.testing.assert_allclose(A2.rmatvec(b1), g, rtol=1e-12, atol=1e-13 * np.abs(g).max())

@@ -149,3 +149,45 @@ def test_a_failed_sliced_start_up_hands_its_waiting_batches_on(monkeypatch):
             out[units] = (got, calls)
         assert out[0][0] == out[1000][0]
         assert out[0][1] == [0] * len(out[0][1]) and out[1000][1][0] > 0  # sliced: batches waited
+
+
+@pytest.mark.parametrize("flight,seed", [("V", 1), ("L", 4)])
+def test_dead_reckoning_one_start_and_many_equal_the_general_solve(flight, seed):
+    """A re-check continues a hypothesis by dead reckoning one start (scalar maths),
+    the initialiser many (2 x 2 systems in closed form): both equal the
+    straightforward fit (``einsum`` normal equations, ``numpy.linalg.solve``, every
+    instant of every start), to rounding, over a whole flight and from the lead-in on."""
+    from dtrack import geometry
+    from dtrack.backend.graph import build_problem
+    from dtrack.backend.initialiser import _instant_table, dead_reckon
+    site, f, rng = Scenario(flight, "paper", seed).build()
+    meas, _, _ = simulate_dopplers(site, f, rng, DopplerSimConfig())
+    pr = build_problem(site, meas, resolve_noise(BackendConfig(), capture=False))
+    starts = np.vstack([f.position_at(np.array([pr.grid.t0_s]))[:, :2] + [3.0, -2.0],
+                        np.random.default_rng(seed).uniform(-200, 200, (4, 2))])
+    table = _instant_table(pr)
+    arrays = site.receiver_arrays()
+    sigma, clip, dt = float(pr.sigma_hz[0]), pr.config.score_clip, pr.grid.step_s
+    x_ref = np.zeros((len(starts), pr.n_states, 4))
+    score_ref = np.zeros(len(starts))
+    for c, p in enumerate(starts):
+        p, v = p.copy(), np.zeros(2)
+        for k, fk in enumerate(table):
+            have = np.isfinite(fk)
+            if have.sum() >= 2:
+                _, grad = geometry.bistatic_range_gradient(geometry.lift_planar(p, pr.altitude_m),
+                                                           arrays.illuminator_m[have], arrays.receiver_m[have])
+                a = -grad[:, :2] / arrays.wavelength_m[have, None]
+                v = np.linalg.solve(a.T @ a + 1e-6 * np.eye(2), a.T @ fk[have])
+                score_ref[c] += np.minimum(((a @ v - fk[have]) / sigma) ** 2, clip).sum()
+            x_ref[c, k] = np.r_[p, v]
+            p = p + v * dt
+    first = int(np.argmax(np.isfinite(table).sum(1) >= 2))
+    for k in range(first - 1, -1, -1):  # the lead-in: the first fitted velocity, back-propagated
+        x_ref[:, k, 2:] = x_ref[:, first, 2:]
+        x_ref[:, k, :2] = x_ref[:, k + 1, :2] - x_ref[:, first, 2:] * dt
+    x_many, score_many = dead_reckon(pr, starts)
+    x_one, score_one = dead_reckon(pr, starts[:1])
+    for x, score, ref, sref in ((x_many, score_many, x_ref, score_ref), (x_one, score_one, x_ref[:1], score_ref[:1])):
+        np.testing.assert_allclose(x, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+        np.testing.assert_allclose(score, sref, rtol=1e-9)

@@ -61,8 +61,11 @@ from threadpoolctl import ThreadpoolController
 SINGULAR_PIVOT = 1e-7
 
 
-_controller = None
 _held = threading.local()  # how deep this thread is inside one_blas_thread
+#: Made once, here: NumPy's and SciPy's OpenBLAS are loaded by now (the imports
+#: above), and making it looks every loaded library up (12 ms, which made at
+#: the first use fell in one step of the online tracker's start-up).
+_controller = ThreadpoolController()
 
 
 @contextlib.contextmanager
@@ -76,13 +79,12 @@ def one_blas_thread():
     took 2.1 s with two threads and milliseconds with one; the block sweeps
     of the 25 s four-receiver batch 4.5 s against 0.25 s (docs/evaluation.md
     has an earlier measurement).  One ``threadpoolctl`` controller, made at
-    the first use (NumPy's and SciPy's OpenBLAS are loaded by then), makes
-    entering it cheap (about 40 us; a fresh ``threadpool_limits`` looks the
-    libraries up again, about 1-2 ms); inside it, entering it again costs
+    import (:data:`_controller`), makes entering it cheap (about 40 us; a
+    fresh ``threadpool_limits`` looks the libraries up again, about 1-2 ms);
+    inside it, entering it again costs
     nothing (the sweeps enter it per window: 80 us each was a third of a
     long flight's leverage sweep).
     """
-    global _controller
     depth = getattr(_held, "depth", 0)
     if depth:
         _held.depth = depth + 1
@@ -91,8 +93,6 @@ def one_blas_thread():
         finally:
             _held.depth = depth
         return
-    if _controller is None:
-        _controller = ThreadpoolController()
     with _controller.limit(limits=1, user_api="blas"):
         _held.depth = 1
         try:

@@ -105,6 +105,12 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
         raise NumericalError(f"Levenberg-Marquardt: the start holds non-finite states "
                              f"({int((~np.isfinite(x)).any(axis=1).sum())} of {len(x)})")
     linearize = _linearizer(problem)
+    # Without priors the banded linearisation's cost is problem.cost's, bit for bit
+    # (the same residuals, losses and links): a trial is then linearised at once, and
+    # an accepted one is the next iteration's linearisation (one prediction of the
+    # Dopplers per iteration, not two).  The units stay those of a trial and of a
+    # linearisation, so a sliced run adopts its result at the same step.
+    ahead = not priors and not problem.n_clock
     A, b, cost = linearize(x, priors)
     yield units
     if not np.isfinite(cost):
@@ -129,12 +135,17 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
                 yield units
                 continue
             trial = x + delta.reshape(x.shape)
-            trial_cost = problem.cost(trial, priors)
+            if ahead:
+                at_trial = linearize(trial)
+                trial_cost = at_trial[2]
+            else:
+                trial_cost = problem.cost(trial, priors)
             yield units
             if np.isfinite(trial_cost) and trial_cost <= cost:
                 accepted = True
                 break
             lam *= 10
+            at_trial = None
         freed = system.nbytes
         del system  # the next linearisation's band replaces it (one band alive at a time)
         release_freed_memory(freed)
@@ -148,7 +159,8 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
         if decrease < relative_tol or step < 1e-7 * (1 + np.abs(x).max()):
             converged = True
             break
-        A, b, cost = linearize(x, priors)
+        A, b, cost = at_trial if ahead else linearize(x, priors)
+        at_trial = None
         yield units
     return Solution(x, cost, initial, it, converged)
 

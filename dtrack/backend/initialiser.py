@@ -25,6 +25,8 @@ receivers cover, derived from the site (never from the truth):
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -35,6 +37,7 @@ from dtrack.backend.batch import lm_steps
 from dtrack.backend.graph import Problem
 from dtrack.backend.hypotheses import Hypothesis, Region, by_rank, distinct
 from dtrack.backend.slices import dead_reckoning_units, drain, timed
+from factors.bistatic_doppler import _range_and_gradient_point as range_and_gradient_point  # scalar geometry
 
 def search_region(site, dim: int, margin_m: float):
     """Bounding box ``(lo, hi)`` of the candidate start positions, m.
@@ -120,17 +123,22 @@ def dead_reckon_steps(problem: Problem, starts_m, n_states: int | None = None, f
     if d == 3:
         # the climb-rate prior, in the fit's units (Hz^2 per (m/s)^2)
         ridge[2, 2] += (sigma / problem.config.climb_prior_mps) ** 2
-    for k in range(n):
+    if c == 1 and d == 2:
+        # one start (a re-check continuing a hypothesis): the same fits in scalar maths
+        x[0], score[0] = yield from _dead_reckon_one(problem, table, p[0], ridge, sigma, units)
+    nodes = {}  # the receivers present at an instant -> their nodes and wavelengths
+    for k in range(0 if c == 1 and d == 2 else n):
         f = table[k]
         have = np.isfinite(f)
         if have.sum() >= d:
+            key = have.tobytes()
+            if key not in nodes:
+                nodes[key] = (tx[None, have], rx[None, have], lam[None, have, None])
+            tx_h, rx_h, lam_h = nodes[key]
             p3 = geometry.lift_planar(p, problem.altitude_m) if d == 2 else p
-            _, grad = geometry.bistatic_range_gradient(p3[:, None], tx[None, have], rx[None, have])
-            a = -grad[..., :d] / lam[None, have, None]          # (c, r, d)
-            normal = np.einsum("cri,crj->cij", a, a) + ridge
-            rhs = np.einsum("cri,r->ci", a, f[have])
-            v = np.linalg.solve(normal, rhs[..., None])[..., 0]
-            res = np.einsum("cri,ci->cr", a, v) - f[have]
+            _, grad = geometry.bistatic_range_gradient(p3[:, None], tx_h, rx_h)
+            a = -grad[..., :d] / lam_h          # (c, r, d)
+            v, res = _velocity_fit(a, f[have], ridge)
             score += np.minimum((res / sigma) ** 2, problem.config.score_clip).sum(1)
             if d == 3:
                 score += (np.minimum(p[:, 2], 0.0) / problem.config.ground_wall_m) ** 2
@@ -150,6 +158,98 @@ def dead_reckon_steps(problem: Problem, starts_m, n_states: int | None = None, f
             x[:, k, d:] = v0
             x[:, k, :d] = x[:, k + 1, :d] - v0 * dt
     return x, score
+
+
+def _dead_reckon_one(problem: Problem, table, start_m, ridge, sigma: float, units: int):
+    """:func:`dead_reckon_steps` of one 2-D start, in scalar arithmetic (a generator of work).
+
+    The same fits as the array path (:func:`_velocity_fit`, geometry's
+    smoothed norm in the factors' scalar form, ``factors.bistatic_doppler._range_and_gradient_point``,
+    pinned to :func:`dtrack.geometry.bistatic_range_gradient`), written
+    without NumPy dispatch: an instant of one start is a dozen small
+    arrays, and a re-check continues a hypothesis over every state it has
+    not solved.  Returns ``(x (n, 4), score)``, equal to the array path's to rounding.
+    """
+    arrays = problem.site.receiver_arrays()
+    nodes = [(tuple(map(float, t)), tuple(map(float, r)), float(lam))
+             for t, r, lam in zip(arrays.illuminator_m, arrays.receiver_m, arrays.wavelength_m)]
+    alt = float(problem.altitude_m)
+    clip = float(problem.config.score_clip)
+    g00, g01, g11 = float(ridge[0, 0]), float(ridge[0, 1]), float(ridge[1, 1])
+    dt = float(problem.grid.step_s)
+    px, py = float(start_m[0]), float(start_m[1])
+    vx = vy = 0.0
+    score = 0.0
+    out = []
+    for f in table.tolist():
+        fit = [(node, fk) for node, fk in zip(nodes, f) if math.isfinite(fk)]
+        if len(fit) >= 2:
+            q = (px, py, alt)
+            a = []
+            for (t_, r_, lam), fk in fit:
+                g = range_and_gradient_point(q, t_, r_)[1]
+                a.append((-g[0] / lam, -g[1] / lam, fk))
+            n00 = n01 = n11 = r0 = r1 = 0.0
+            for a0, a1, fk in a:
+                n00 += a0 * a0
+                n01 += a0 * a1
+                n11 += a1 * a1
+                r0 += a0 * fk
+                r1 += a1 * fk
+            n00, n01, n11 = n00 + g00, n01 + g01, n11 + g11
+            det = n00 * n11 - n01 * n01
+            vx = (n11 * r0 - n01 * r1) / det
+            vy = (n00 * r1 - n01 * r0) / det
+            part = 0.0
+            for a0, a1, fk in a:
+                e = (a0 * vx + a1 * vy - fk) / sigma
+                part += min(e * e, clip)
+            score += part
+        out.append((px, py, vx, vy))
+        px, py = px + vx * dt, py + vy * dt
+        yield units
+    return np.array(out).reshape(-1, 4), score
+
+
+def _velocity_fit(a, f, ridge):
+    r"""Each candidate's least-squares velocity and residuals at one instant.
+
+    .. math::
+
+        v = (A^T A + \Lambda)^{-1} A^T f, \qquad e = A v - f
+
+    for ``A = a[c]`` (receivers x d) and the ridge ``Lambda``.  In 2-D the
+    2 x 2 system is solved in closed form on ``(c, r)`` arrays (a dozen NumPy
+    calls: a single candidate's instant, a re-check's continuation, was
+    mostly the per-call overhead of ``einsum`` and a batched
+    ``numpy.linalg.solve``); the numbers are those of the general solve to
+    rounding (the normal matrix is symmetric positive definite: the ridge).
+
+    Parameters
+    ----------
+    a : ndarray, shape (c, r, d)
+    f : ndarray, shape (r,)
+    ridge : ndarray, shape (d, d)
+
+    Returns
+    -------
+    v : ndarray, shape (c, d)
+    res : ndarray, shape (c, r)
+    """
+    if a.shape[2] != 2:
+        normal = np.einsum("cri,crj->cij", a, a) + ridge
+        rhs = np.einsum("cri,r->ci", a, f)
+        v = np.linalg.solve(normal, rhs[..., None])[..., 0]
+        return v, np.einsum("cri,ci->cr", a, v) - f
+    a0, a1 = a[..., 0], a[..., 1]
+    n00 = (a0 * a0).sum(1) + ridge[0, 0]
+    n01 = (a0 * a1).sum(1) + ridge[0, 1]
+    n11 = (a1 * a1).sum(1) + ridge[1, 1]
+    r0, r1 = a0 @ f, a1 @ f
+    det = n00 * n11 - n01 * n01
+    v0 = (n11 * r0 - n01 * r1) / det
+    v1 = (n00 * r1 - n01 * r0) / det
+    return np.column_stack([v0, v1]), a0 * v0[:, None] + a1 * v1[:, None] - f
 
 
 def extend_by_dead_reckoning(problem: Problem, x_head: np.ndarray) -> np.ndarray:
