@@ -898,17 +898,19 @@ class BandedCholesky:
         """
         nb = self.n // size
         blocks = np.arange(nb) if blocks is None else np.asarray(blocks, dtype=int)
-        where = {}
-        for j, k in enumerate(blocks):
-            where.setdefault(int(k), []).append(j)
+        # the asked blocks by index (no dict of one entry per block: a long track's was 7 MB)
+        order = np.argsort(blocks, kind="stable")
+        ordered = blocks[order]
         out = np.empty((len(blocks), size, size))
         step = size * max(1, -(-self.u // size))
         first = int(blocks.min()) if len(blocks) else nb
+        within = np.arange(size)
         for start, rows, sigma in self.windows(step):
-            for k in range(start // size, (start + rows) // size):
-                for j in where.get(k, ()):
-                    o = k * size - start
-                    out[j] = sigma[o:o + size, o:o + size]
+            lo, hi = np.searchsorted(ordered, [start // size, (start + rows) // size])
+            if hi > lo:
+                j = order[lo:hi]
+                at = (blocks[j] * size - start)[:, None] + within  # each block's rows in the window
+                out[j] = sigma[at[:, :, None], at[:, None, :]]
             if start <= first * size:
                 break  # the sweep runs from the end: the earlier blocks are not asked for
         return out
