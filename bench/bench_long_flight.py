@@ -8,7 +8,9 @@ site, seed 0) is simulated once into ``--cache`` and then tracked in a fresh
 process, so each run's peak RSS is its own (imports, the Doppler table and
 the tracker; not the simulator).  Printed per flight: wall time of
 ``track_measurements`` (online, then the final smoothing), the peak RSS and
-the RSS sampled after each minute of flight, the CPU time (all of it and
+the RSS sampled after each minute of flight, the largest RSS after the
+last batch was consumed (sampled every 5 ms: the final smoothing's own
+peak, and when it came), the CPU time (all of it and
 until the last batch was consumed: the wall time depends on the shared
 machine's load), and all against the shortest
 flight of the same run (the baseline).  ``--code DIR`` runs another checkout's
@@ -27,6 +29,7 @@ import os
 import resource
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -66,6 +69,7 @@ def child(args):
     t_first = float(meas.t_s.min())
 
     cpu_stream_end = [float("nan")]
+    online_end = {}  # RSS and wall clock when the last batch was consumed
 
     def stream():
         next_min = 1
@@ -75,6 +79,20 @@ def child(args):
                 next_min += 1
             yield b
         cpu_stream_end[0] = time.process_time()
+        online_end.update(rss_mb=_rss_mb(), t=time.perf_counter())
+
+    # the largest RSS after the stream ended, and when (every 5 ms): the final smoothing's own peak
+    after = {"peak_mb": 0.0, "at": float("nan")}
+    stop = threading.Event()
+
+    def sample():
+        while not stop.wait(0.005):
+            if online_end:
+                rss = _rss_mb()
+                if rss > after["peak_mb"]:
+                    after.update(peak_mb=rss, at=time.perf_counter())
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
     rss0 = _rss_mb()
     t0 = time.perf_counter()
     c0 = time.process_time()
@@ -82,12 +100,16 @@ def child(args):
     source = stream() if args.mode == "online" else meas
     r = track_measurements(site, source, cfg)
     wall = time.perf_counter() - t0
+    stop.set()
+    sampler.join()
     # CPU time (the machine is shared: wall time depends on the load); "online":
     # until the last batch was consumed (the final smoothing follows it)
     out = {"wall_s": wall, "cpu_s": time.process_time() - c0, "cpu_online_s": cpu_stream_end[0] - c0,
            "rss_start_mb": rss0, "rss_end_mb": _rss_mb(),
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-           "rss_at_minute_mb": rss_at, "timings_s": r.timings_s, "states": int(getattr(r, "n_states", r.problem.n_states)),
+           "rss_at_minute_mb": rss_at, "rss_online_end_mb": online_end.get("rss_mb", float("nan")),
+           "peak_after_online_mb": after["peak_mb"],
+           "peak_after_online_at_s": after["at"] - online_end.get("t", float("nan")), "timings_s": r.timings_s, "states": int(getattr(r, "n_states", r.problem.n_states)),
            "dopplers": int(len(meas)), "trustworthy": bool(r.test.passed)}
     print("RESULT " + json.dumps(out))
 
@@ -130,6 +152,9 @@ def main(argv=None):
               f"{res['cpu_online_s']:6.1f} s), peak RSS {res['peak_rss_mb']:6.0f} MB, "
               f"RSS after 1 min {first if first is None else round(first)} MB, at the end "
               f"{res['rss_end_mb']:.0f} MB, trustworthy {res['trustworthy']}")
+        print(f"         RSS when the last batch was consumed {res['rss_online_end_mb']:.0f} MB; largest after it "
+              f"{res['peak_after_online_mb']:.0f} MB, {res['peak_after_online_at_s']:.1f} s later "
+              f"(final smoothing {t.get('final_smoothing', float('nan')):.1f} s)")
         series = sorted((int(k), v) for k, v in at.items())
         step = max(1, len(series) // 6)
         print("         RSS by minute of flight: " + ", ".join(f"{k}: {v:.0f}" for k, v in series[::step]) + " MB")

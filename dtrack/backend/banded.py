@@ -109,31 +109,30 @@ MMAP_THRESHOLD_BYTES = 1 << 20
 _libc = None
 
 
-def release_freed_memory(nbytes: int) -> bool:
-    """Give freed arrays' pages back to the system where ``nbytes`` of arrays are (or are about to be) freed.
+def bound_heap() -> bool:
+    """Fix glibc's mmap threshold at :data:`MMAP_THRESHOLD_BYTES` for the rest of the process (once).
 
     glibc's ``malloc`` raises its mmap threshold to the largest array freed
-    (up to 32 MB), so after the first iteration of a long track the
-    Jacobian's and the geometry's arrays come from its heap, and what is
-    freed there stays resident while the next iteration maps new ones: on
+    (up to 32 MB), so after a long track's first arrays are freed the
+    Jacobian's, the geometry's and the rows' arrays come from its heap, and
+    what is freed there stays resident while the next ones are mapped: on
     the 30-minute flight's final smoothing the resident peaks were some
     30 MB above what the stages held (RSS 111, 143, 164 MB above the start
-    against 82, 106, 123 MB traced).  So the first time a whole-track
-    iteration holds or frees at least :data:`TRIM_BYTES`, the threshold is fixed at
-    :data:`MMAP_THRESHOLD_BYTES` (``mallopt(M_MMAP_THRESHOLD)``, for the
-    rest of the process: arrays of a megabyte or more are unmapped when
-    freed; this took the peaks to 85, 114, 128 MB at the same CPU time) and
-    the heap is trimmed (``malloc_trim(0)``).  Elsewhere than glibc it does
+    against 82, 106, 123 MB traced).  With the threshold fixed
+    (``mallopt(M_MMAP_THRESHOLD)``) arrays of a megabyte or more are
+    unmapped when freed (the peaks were 85, 114, 128 MB at the same CPU
+    time).  The tracker fixes it as it starts
+    (:func:`dtrack.backend.tracker.track_measurements`): fixed only once a
+    long track was seen, the online part had already grown the threshold
+    and left its heap to the final smoothing.  Elsewhere than glibc it does
     nothing.
 
     Returns
     -------
     bool
-        Whether the allocator was asked.
+        Whether the allocator takes the setting.
     """
     global _libc
-    if nbytes < TRIM_BYTES:
-        return False
     if _libc is None:
         try:
             import ctypes
@@ -142,7 +141,23 @@ def release_freed_memory(nbytes: int) -> bool:
             _libc = libc
         except (OSError, AttributeError):
             _libc = False
-    if not _libc:
+    return bool(_libc)
+
+
+def release_freed_memory(nbytes: int) -> bool:
+    """Give freed arrays' pages back to the system where ``nbytes`` of arrays are (or are about to be) freed.
+
+    The first time a whole-track iteration holds or frees at least
+    :data:`TRIM_BYTES`, the heap's threshold is fixed (:func:`bound_heap`,
+    if the tracker has not yet), and each time the heap is trimmed
+    (``malloc_trim(0)``: a trim walks the heap, so small ones are skipped).
+
+    Returns
+    -------
+    bool
+        Whether the allocator was asked.
+    """
+    if nbytes < TRIM_BYTES or not bound_heap():
         return False
     _libc.malloc_trim(0)
     return True

@@ -47,7 +47,7 @@ from typing import Iterable
 import numpy as np
 from scipy import stats
 
-from dtrack.backend.banded import single_threaded_blas
+from dtrack.backend.banded import bound_heap, single_threaded_blas
 from dtrack.backend.batch import BatchResult, Solution, solve_batch
 from dtrack.backend.clock import ClockEstimate, clock_report, estimate_clock_offsets
 from dtrack.backend.calibration import MIN_DOF, MISFIT_OVERLAP_FACTOR, Calibration, calibrate
@@ -659,6 +659,7 @@ def track_measurements(site: Site, source, config: BackendConfig) -> TrackerResu
     """
     config = resolve_noise(config.validate(), capture=False)
     check_observable(site)
+    bound_heap()  # freed arrays of a megabyte or more go back to the system (a long track's final smoothing)
     dropped = []
     if isinstance(source, DopplerMeasurements):
         # a table is screened whole; a stream is screened at each start-up
