@@ -3,7 +3,8 @@ r"""Batch reference: the whole graph solved at once, with its marginal covarianc
 Levenberg-Marquardt is driven from Python on a Python-owned state array
 (``gtsam/notes``: GTSAM's own LM hands every CustomFactor callback a copy of
 all Values, O(n^2) in the track length).  Each iteration linearises the same
-graph (:meth:`dtrack.backend.graph.Problem.linearize`, one vectorised pass),
+graph (:meth:`dtrack.backend.graph.Problem.linearize_blocks`, one vectorised pass, as block
+rows that the banded solver reads with no sparse matrix built),
 solves the damped normal equations
 
 .. math::
@@ -94,7 +95,8 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
     """Levenberg-Marquardt (module doc) as a generator of work.
 
     Yields the work units (:func:`dtrack.backend.slices.lm_units`) of each
-    linearisation and of each trial step (damped solve and cost) just done,
+    linearisation and of each trial step (damped solve and cost; without
+    priors the trial's linearisation, which an accepted trial hands on) just done,
     and returns the :class:`Solution`.  Its numbers do not depend on how it
     is run: :func:`levenberg_marquardt` drains it in one go, the online
     tracker a bounded number of units per step (:class:`~dtrack.backend.slices.Sliced`).
