@@ -191,3 +191,21 @@ def test_dead_reckoning_one_start_and_many_equal_the_general_solve(flight, seed)
     for x, score, ref, sref in ((x_many, score_many, x_ref, score_ref), (x_one, score_one, x_ref[:1], score_ref[:1])):
         np.testing.assert_allclose(x, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
         np.testing.assert_allclose(score, sref, rtol=1e-9)
+
+
+def test_protection_levels_in_chunks_equal_one_pass(monkeypatch):
+    """The causal protection levels are computed a chunk of estimates at a time (bounded
+    temporaries on a long flight): the same levels, bit for bit, as in one pass, with
+    rows of one mode and of several."""
+    import dtrack.backend.online as online
+    rng = np.random.default_rng(5)
+    n = 300
+    p = rng.normal(size=(n, 2))
+    cov = np.einsum("nij,nkj->nik", *(2 * [rng.normal(size=(n, 2, 2))])) + 0.1 * np.eye(2)
+    rows = np.sort(rng.choice(n, 120))
+    weight, alt_p = rng.uniform(0.1, 1.0, len(rows)), p[rows] + rng.normal(0, 3.0, (len(rows), 2))
+    monkeypatch.setattr(online, "HPL_CHUNK", 10 * n)
+    whole = online.causal_protection_levels(p, cov, rows, weight, alt_p)
+    monkeypatch.setattr(online, "HPL_CHUNK", 7)
+    np.testing.assert_array_equal(online.causal_protection_levels(p, cov, rows, weight, alt_p), whole)
+    assert np.all(np.isfinite(whole)) and np.all(whole > 0)
