@@ -71,6 +71,8 @@ def _run(site, meas, units, monkeypatch=None, slow=None):
             return wrapper
 
         monkeypatch.setattr(Problem, "linearize", counted(lin, "linearize"))
+        # (the banded LM linearises as block rows, and a trial by its linearisation)
+        monkeypatch.setattr(Problem, "linearize_blocks", counted(Problem.linearize_blocks, "linearize"))
         monkeypatch.setattr(Problem, "cost", counted(cost, "cost"))
 
     def emitted():

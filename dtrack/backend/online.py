@@ -976,15 +976,15 @@ def causal_protection_levels(p_m, cov_mode_m2, alt_row, alt_weight, alt_p_m) -> 
     # (113 MB for 36 000 estimates of two modes, the 30-minute flight's peak)
     out = np.empty(n)
     cov_mode = np.asarray(cov_mode_m2)
-    for lo in range(0, n, HPL_CHUNK):
-        hi = min(lo + HPL_CHUNK, n)
+    for lo in range(0, n, _HPL_CHUNK):
+        hi = min(lo + _HPL_CHUNK, n)
         cov = np.repeat(cov_mode[lo:hi, None, :2, :2], k, axis=1)
         out[lo:hi] = mixture_protection_level_m(cov, offset[lo:hi], weight[lo:hi])
     return out
 
 
 #: Estimates whose protection levels are computed at a time (:func:`causal_protection_levels`).
-HPL_CHUNK = 2048
+_HPL_CHUNK = 2048
 
 
 def coast_fill(x, step_s: float, dim: int) -> np.ndarray:
