@@ -3,7 +3,8 @@ r"""Batch reference: the whole graph solved at once, with its marginal covarianc
 Levenberg-Marquardt is driven from Python on a Python-owned state array
 (``gtsam/notes``: GTSAM's own LM hands every CustomFactor callback a copy of
 all Values, O(n^2) in the track length).  Each iteration linearises the same
-graph (:meth:`dtrack.backend.graph.Problem.linearize`, one vectorised pass),
+graph (:meth:`dtrack.backend.graph.Problem.linearize_blocks`, one vectorised pass, as block
+rows that the banded solver reads with no sparse matrix built),
 solves the damped normal equations
 
 .. math::
@@ -35,7 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from dtrack.backend.banded import (BandedInformation, SingularInformation, release_freed_memory,
+from dtrack.backend.banded import (BandedInformation, BlockJacobian, SingularInformation, release_freed_memory,
                                    single_threaded_blas)
 from dtrack.backend.graph import Problem
 from dtrack.backend.slices import drain, lm_units
@@ -94,7 +95,8 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
     """Levenberg-Marquardt (module doc) as a generator of work.
 
     Yields the work units (:func:`dtrack.backend.slices.lm_units`) of each
-    linearisation and of each trial step (damped solve and cost) just done,
+    linearisation and of each trial step (damped solve and cost; without
+    priors the trial's linearisation, which an accepted trial hands on) just done,
     and returns the :class:`Solution`.  Its numbers do not depend on how it
     is run: :func:`levenberg_marquardt` drains it in one go, the online
     tracker a bounded number of units per step (:class:`~dtrack.backend.slices.Sliced`).
@@ -104,7 +106,14 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
     if not np.all(np.isfinite(x)):
         raise NumericalError(f"Levenberg-Marquardt: the start holds non-finite states "
                              f"({int((~np.isfinite(x)).any(axis=1).sum())} of {len(x)})")
-    A, b, cost = problem.linearize(x, priors)
+    linearize = _linearizer(problem)
+    # Without priors the banded linearisation's cost is problem.cost's, bit for bit
+    # (the same residuals, losses and links): a trial is then linearised at once, and
+    # an accepted one is the next iteration's linearisation (one prediction of the
+    # Dopplers per iteration, not two).  The units stay those of a trial and of a
+    # linearisation, so a sliced run adopts its result at the same step.
+    ahead = not priors and not problem.n_clock
+    A, b, cost = linearize(x, priors)
     yield units
     if not np.isfinite(cost):
         raise NumericalError("Levenberg-Marquardt: the cost at the start is not finite")
@@ -116,7 +125,7 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
         system = _NormalEquations(A, problem)
         if it == 1:
             release_freed_memory(system.nbytes)  # a long track: big arrays unmapped when freed from now on
-        g = A.T @ b
+        g = system.gradient(b)
         del A  # (the system holds it)
         diag = system.diagonal() + 1e-9
         accepted = False
@@ -128,12 +137,17 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
                 yield units
                 continue
             trial = x + delta.reshape(x.shape)
-            trial_cost = problem.cost(trial, priors)
+            if ahead:
+                at_trial = linearize(trial)
+                trial_cost = at_trial[2]
+            else:
+                trial_cost = problem.cost(trial, priors)
             yield units
             if np.isfinite(trial_cost) and trial_cost <= cost:
                 accepted = True
                 break
             lam *= 10
+            at_trial = None
         freed = system.nbytes
         del system  # the next linearisation's band replaces it (one band alive at a time)
         release_freed_memory(freed)
@@ -147,9 +161,17 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
         if decrease < relative_tol or step < 1e-7 * (1 + np.abs(x).max()):
             converged = True
             break
-        A, b, cost = problem.linearize(x, priors)
+        A, b, cost = at_trial if ahead else linearize(x, priors)
+        at_trial = None
         yield units
     return Solution(x, cost, initial, it, converged)
+
+
+def _linearizer(problem: Problem):
+    """The linearisation the solvers use: block rows where the information is
+    banded (:meth:`Problem.linearize_blocks`: no sparse matrix built), the
+    sparse Jacobian where free clock offsets couple every state."""
+    return problem.linearize if problem.n_clock else problem.linearize_blocks
 
 
 class _NormalEquations:
@@ -174,11 +196,16 @@ class _NormalEquations:
             self._band = problem.information(A)
             self._diagonal = self._band.diagonal()
         #: what it holds (the Jacobian and the band or the sparse H), bytes
-        self.nbytes = A.data.nbytes + A.indices.nbytes + A.indptr.nbytes + (
-            self._band.ab.nbytes if self._band is not None else self._H.data.nbytes + self._H.indices.nbytes)
+        self.nbytes = (A.nbytes if isinstance(A, BlockJacobian) else A.data.nbytes + A.indices.nbytes
+                       + A.indptr.nbytes) + (self._band.ab.nbytes if self._band is not None
+                                             else self._H.data.nbytes + self._H.indices.nbytes)
 
     def diagonal(self) -> np.ndarray:
         return self._diagonal
+
+    def gradient(self, b) -> np.ndarray:
+        """``A^T b``."""
+        return self._A.rmatvec(b) if isinstance(self._A, BlockJacobian) else self._A.T @ b
 
     def solve_damped(self, damping, rhs) -> np.ndarray:
         """``(H + diag(damping))^{-1} rhs``; raises LinAlgError or RuntimeError when singular."""
@@ -369,7 +396,7 @@ def marginal_covariances(problem: Problem, x, *, priors=(), states=None, with_cl
         ``H`` is not positive definite: the data do not determine the track
         (the message gives the time where the elimination failed).
     """
-    A, _, _ = problem.linearize(x, priors)
+    A, _, _ = _linearizer(problem)(x, priors)
     s, n = problem.state_size, problem.n_states
     nx, nc = n * s, problem.n_clock
     H_xc = H_cc = None
