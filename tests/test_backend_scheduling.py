@@ -125,9 +125,10 @@ def test_work_per_step_is_bounded_and_off_the_emitting_path(case, monkeypatch):
     assert [t["slices"] for t in tr.tasks if t["kind"] == "start-up"][0] > 1
     # nothing heavy before a step's estimate is emitted
     assert on_path == 0
-    # per step: the budget plus at most one piece of each kind in progress
-    # (a piece: one linearisation or trial of the largest problem)
-    bound = BUDGET + 2 * largest
+    # per step: the background budget, the consistency re-solves' own budget, plus at
+    # most one piece of each kind in progress (a piece: one linearisation or trial of
+    # the largest problem; kinds: a re-check or start-up, a consistency re-solve)
+    bound = BUDGET + _config(BUDGET).consistency_units + 3 * largest
     assert max(per_step.values()) <= bound, (max(per_step.values()), bound)
     units = tr.emitted["work_units"][1:]
     pieces = max(t["largest_piece"] for t in background)
