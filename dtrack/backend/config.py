@@ -194,6 +194,9 @@ class BackendConfig:
                                      "is reported as unobservable (not as a value).", unit="s", gt=0)
     continuation_growth: float = param(1.5, "3-D continuation: the solved span grows by this factor per "
                                        "stage.", unit="1", gt=1)
+    altitude_search_m: float = param(4.0, "3-D batch: spacing of the height levels from which the best "
+                                     "track is solved again, flown level, to find the minima stacked in height "
+                                     "(0: no altitude search).", unit="m", ge=0)
 
     def __post_init__(self):
         check_params(self, "backend")

@@ -21,6 +21,15 @@ receivers cover, derived from the site (never from the truth):
    duplicates: :mod:`dtrack.backend.hypotheses`).
 4. :func:`chi_square_test` of a final cost says whether a solution is
    trustworthy.
+
+3-D: the height is the weakly observed coordinate, and one data set holds
+several minima stacked in height (the truth, one about 8 m higher, and the
+mirror about the receivers' mean height, often below the ground) whose costs
+differ by 1-4 (docs/backend.md, 3-D).  The starts of the horizon all fall
+into one of them.  So the batch tracker also runs :func:`altitude_search` from its
+best track: the track flown level at each height of the search region's
+grid, and its mirror; every minimum found joins the ranked hypotheses, and one within ``ln(1/risk)`` of the best flags the track
+(:func:`altitude_separation_m` names it an altitude mirror).
 """
 
 from __future__ import annotations
@@ -195,6 +204,84 @@ def _extend_once(problem: Problem, x_head: np.ndarray):
     out = np.concatenate([x_head[:-1], tail[0]], axis=0)
     # keep the solved velocity at the junction when the tail has no fit there
     return out
+
+
+def level_start(x, level_m: float) -> np.ndarray:
+    """The track ``x`` (n, 6) flown level at height ``level_m``: ``z = level_m``,
+    ``v_z = 0``, the horizontal states kept."""
+    s = np.array(x, dtype=float)
+    s[:, 2] = level_m
+    s[:, 5] = 0.0
+    return s
+
+
+def mirror_start(x, height_m: float) -> np.ndarray:
+    """The track ``x`` (n, 6) mirrored about the height ``height_m``:
+    ``z -> 2 height_m - z``, ``v_z -> -v_z``."""
+    s = np.array(x, dtype=float)
+    s[:, 2] = 2.0 * height_m - s[:, 2]
+    s[:, 5] = -s[:, 5]
+    return s
+
+
+def altitude_search(problem: Problem, x, region: Region, spacing_m: float) -> list[Hypothesis]:
+    r"""The 3-D minima stacked in height around a solved track (module doc).
+
+    Starts, each solved by Levenberg-Marquardt on the whole ``problem``:
+
+    - :func:`level_start` of ``x`` at each level of the region's height grid,
+      ``lo_z, lo_z + spacing_m, ..., hi_z`` (the horizontal track is good; a
+      level start falls into the height basin around its level, and the
+      basins are a few metres deep: docs/backend.md, 3-D);
+    - between two neighbouring levels whose solutions differ (by more than
+      ``minimum_separation_m`` somewhere), their midpoint, once (spacing/2);
+    - :func:`mirror_start` of ``x`` about the receivers' mean height
+      :math:`h`, when the mirror's mean height is above the ground (with the
+      receivers at one height and far illuminators the Dopplers are
+      symmetric in it).
+
+    Parameters
+    ----------
+    problem : Problem
+        3-D.
+    x : ndarray, shape (n, 6)
+        A solved track on ``problem``'s grid.
+    region : Region
+        The initialiser's search region; it ranks the minima.
+    spacing_m : float
+        Spacing of the height levels, m.
+
+    Returns
+    -------
+    list of Hypothesis
+        One per start, ranked by ``region`` (duplicates included; the caller
+        keeps the distinct ones).
+    """
+    cfg = problem.config
+
+    def solve(x0):
+        sol = drain(lm_steps(problem, x0, max_iterations=cfg.max_iterations))
+        return region.hypothesis(sol.x, sol.cost)
+
+    levels = list(np.arange(float(region.lo_m[2]), float(region.hi_m[2]) + 1e-9, spacing_m))
+    found = [solve(level_start(x, z)) for z in levels]
+    out = list(found)
+    for i in range(len(levels) - 1):
+        if len(distinct([found[i], found[i + 1]], 3, cfg.minimum_separation_m)) > 1:
+            out.append(solve(level_start(x, 0.5 * (levels[i] + levels[i + 1]))))
+    h = float(problem.site.receiver_arrays().receiver_m[:, 2].mean())
+    m = mirror_start(x, h)
+    if m[:, 2].mean() > 0.0:
+        out.append(solve(m))
+    return out
+
+
+def altitude_separation_m(x_other, x_best) -> tuple[float, float]:
+    """How two 3-D tracks differ: median height difference (other minus best) and
+    median horizontal distance, m (an altitude mirror: the first dominates)."""
+    n = min(len(x_other), len(x_best))
+    d = np.asarray(x_other)[:n, :3] - np.asarray(x_best)[:n, :3]
+    return float(np.median(d[:, 2])), float(np.median(np.linalg.norm(d[:, :2], axis=1)))
 
 
 def _distinct_best(starts, score, keep: int, min_separation_m: float):

@@ -57,8 +57,8 @@ from dtrack.backend.graph import Problem, build_problem, check_observable
 from dtrack.backend.hypotheses import best, distinct
 from dtrack.backend.integrity import (causal_normalised_residuals, long_run_variance_factors,
                                       track_protection_levels, unresolved_alternatives, unresolved_margin)
-from dtrack.backend.initialiser import (ChiSquareTest, InitResult, chi_square_test,
-                                       extend_by_dead_reckoning, initialise)
+from dtrack.backend.initialiser import (ChiSquareTest, InitResult, altitude_search, altitude_separation_m,
+                                       chi_square_test, extend_by_dead_reckoning, initialise)
 from dtrack.backend.models import infer_step_s, segment_index
 from dtrack.backend.noise import resolve_noise
 from dtrack.backend.online import OnlineResult, OnlineTracker
@@ -168,14 +168,20 @@ class TrackerResult:
             alts = unresolved_alternatives(part.hypotheses, part.hypothesis_best, part.problem.dim,
                                            config.minimum_separation_m)
             if alts:
-                _, delta, sep = min(alts, key=lambda a: a[1])
+                j, delta, sep = min(alts, key=lambda a: a[1])
                 where = f"segment {i}: " if self.segments else ""
                 many = len(alts) > 1
+                kind = "a mirror track"
+                if part.problem.dim == 3:
+                    dz, dxy = altitude_separation_m(part.hypotheses[j].x, part.hypotheses[part.hypothesis_best].x)
+                    if abs(dz) > dxy:
+                        kind = (f"an altitude mirror: it flies {abs(dz):.0f} m {'higher' if dz > 0 else 'lower'}, "
+                                "the height is not resolved")
                 why.append(f"{where}unresolved ambiguity: {len(alts)} other trajector"
                            f"{'ies' if many else 'y'} (up to {max(a[2] for a in alts):.0f} m away) "
                            f"explain{'' if many else 's'} the data nearly as well (the closest in evidence by "
                            f"{delta:.1f}, "
-                           f"within ln(1/risk) = {unresolved_margin():.1f}; a mirror track)")
+                           f"within ln(1/risk) = {unresolved_margin():.1f}; {kind})")
             region = part.init.region
             outside = region.penalty(part.solution.x)
             if outside > unresolved_margin():
@@ -412,11 +418,17 @@ def run_batch(site: Site, measurements: DopplerMeasurements, config: BackendConf
         hyps.append(region.hypothesis(res.solution.x, res.solution.cost))
         results.append(res)
         tried.append({"cost": res.solution.cost, "rank": hyps[-1].rank})
+    states = [r.solution.x for r in results]
+    if problem.dim == 3 and hyps and config.altitude_search_m > 0:
+        # the minima stacked in height that the horizon's starts missed (initialiser module doc)
+        for h in altitude_search(problem, hyps[best(hyps)].x, region, config.altitude_search_m):
+            hyps.append(h)
+            states.append(h.x)
+            tried.append({"cost": h.cost, "rank": h.rank, "altitude_search": True})
     top = best(hyps)
-    chosen = results[top]
     alive, followed = distinct_hypotheses(hyps, top, config)
     t1 = time.perf_counter()
-    problem, final, rejected, clock, calib = _with_clocks(site, measurements, problem, chosen.solution.x, config)
+    problem, final, rejected, clock, calib = _with_clocks(site, measurements, problem, states[top], config)
     t2 = time.perf_counter()
     test = chi_square_test(problem, final.solution.cost, config.chi2_confidence)
     return TrackerResult(problem, init, final.solution, final.covariance, test, rejected,
