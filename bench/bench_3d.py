@@ -163,6 +163,19 @@ def summary(rows, errs, covs):
     return out
 
 
+def summarise_saved(folder: Path):
+    """Print the row summaries of the runs kept by ``--save-dir``."""
+    groups = {}
+    for f in sorted(folder.glob("*.npz")):
+        z = np.load(f)
+        r = json.loads(str(z["run"]))
+        g = groups.setdefault((r["row"], r["variant"]), ([], [], []))
+        for lst, v in zip(g, (r, z["err"], z["cov"])):
+            lst.append(v)
+    for (row, name), acc in groups.items():
+        print(json.dumps({"row": row, "variant": name, "summary": summary(*acc)}))
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--rows", default="site3d,elsewhere")
@@ -171,7 +184,12 @@ def main(argv=None):
     p.add_argument("--seed-start", type=int, default=100, help="first seed of each row (default 100)")
     p.add_argument("--baseline", action="store_true", help="also run each case with the altitude search off")
     p.add_argument("--json", type=Path, help="write every run and the summaries here")
+    p.add_argument("--save-dir", type=Path, help="also keep each run (errors, bound) here, one .npz per run")
+    p.add_argument("--summarise", type=Path, help="only print the summaries of the runs kept in this folder "
+                   "(an interrupted bench's)")
     args = p.parse_args(argv)
+    if args.summarise:
+        return summarise_saved(args.summarise)
     variants = {"altitude_search": BackendConfig()}
     if args.baseline:
         variants["baseline"] = BackendConfig(altitude_search_m=0.0)
@@ -182,6 +200,10 @@ def main(argv=None):
         for label, site, flight, meas, noise in cases(row, n, args.seed_start):
             for name, cfg in variants.items():
                 r, e, c = one_run(label, site, flight, meas, noise, cfg)
+                if args.save_dir:
+                    args.save_dir.mkdir(parents=True, exist_ok=True)
+                    np.savez(args.save_dir / f"{row}-{name}-{label}.npz", err=e, cov=c,
+                             run=json.dumps({"row": row, "variant": name, **r}))
                 for lst, v in zip(acc[name], (r, e, c)):
                     lst.append(v)
                 print(json.dumps({"row": row, "variant": name, **r}), flush=True)
