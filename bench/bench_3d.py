@@ -183,6 +183,7 @@ def main(argv=None):
     p.add_argument("--elsewhere", type=int, default=100, help="elsewhere: scenes (default 100)")
     p.add_argument("--seed-start", type=int, default=100, help="first seed of each row (default 100)")
     p.add_argument("--baseline", action="store_true", help="also run each case with the altitude search off")
+    p.add_argument("--variants", help="comma-separated: altitude_search, baseline (overrides --baseline)")
     p.add_argument("--json", type=Path, help="write every run and the summaries here")
     p.add_argument("--save-dir", type=Path, help="also keep each run (errors, bound) here, one .npz per run")
     p.add_argument("--summarise", type=Path, help="only print the summaries of the runs kept in this folder "
@@ -190,9 +191,9 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.summarise:
         return summarise_saved(args.summarise)
-    variants = {"altitude_search": BackendConfig()}
-    if args.baseline:
-        variants["baseline"] = BackendConfig(altitude_search_m=0.0)
+    variants = {"altitude_search": BackendConfig(), "baseline": BackendConfig(altitude_search_m=0.0)}
+    chosen = args.variants.split(",") if args.variants else ["altitude_search"] + ["baseline"] * args.baseline
+    variants = {k: variants[k] for k in chosen}
     result = {}
     for row in args.rows.split(","):
         n = args.seeds if row == "site3d" else args.elsewhere
