@@ -48,7 +48,7 @@ import numpy as np
 from scipy import stats
 
 from dtrack.backend.banded import single_threaded_blas
-from dtrack.backend.batch import BatchResult, Solution, solve_batch
+from dtrack.backend.batch import BatchResult, Solution, levenberg_marquardt, solve_batch
 from dtrack.backend.clock import ClockEstimate, clock_report, estimate_clock_offsets
 from dtrack.backend.calibration import MIN_DOF, MISFIT_OVERLAP_FACTOR, Calibration, calibrate
 from dtrack.backend.calibration import apply as apply_calibration
@@ -368,6 +368,30 @@ def reject_outliers(site: Site, measurements: DopplerMeasurements, problem: Prob
     return (*solved(pr), n_rejected)
 
 
+def _reranked(problem: Problem, solution: Solution, alive, followed: int, region, config: BackendConfig):
+    """The hypotheses ranked again on the final (calibrated) problem, the track kept.
+
+    They were ranked on the configured noise; the calibration puts each
+    receiver's estimated noise in its place, and with noise above the
+    configured one every cost difference was too large by the variance ratio
+    (elsewhere seed 21: noise 1.46 Hz, the truth's minimum out of the
+    ``ln(1/risk)`` margin and a track 15 m off trusted).  Each alternative is
+    solved again from its states on the final problem; the followed one is
+    the final solution.  A hypothesis on another grid (rejection at the ends)
+    keeps its rank.
+    """
+    out = []
+    for i, h in enumerate(alive):
+        if i == followed:
+            out.append(region.hypothesis(solution.x, solution.cost))
+        elif len(h.x) == problem.n_states:
+            sol = levenberg_marquardt(problem, h.x, max_iterations=config.max_iterations)
+            out.append(region.hypothesis(sol.x, sol.cost))
+        else:
+            out.append(h)
+    return out, followed
+
+
 def _with_clocks(site: Site, measurements: DopplerMeasurements, problem: Problem, x, config: BackendConfig):
     """The final solve: clock offsets estimated with the track when configured
     (:mod:`dtrack.backend.clock`), else noise and motion from the data
@@ -429,6 +453,8 @@ def run_batch(site: Site, measurements: DopplerMeasurements, config: BackendConf
     alive, followed = distinct_hypotheses(hyps, top, config)
     t1 = time.perf_counter()
     problem, final, rejected, clock, calib = _with_clocks(site, measurements, problem, states[top], config)
+    if problem.dim == 3 and len(alive) > 1:
+        alive, followed = _reranked(problem, final.solution, alive, followed, region, config)
     t2 = time.perf_counter()
     test = chi_square_test(problem, final.solution.cost, config.chi2_confidence)
     return TrackerResult(problem, init, final.solution, final.covariance, test, rejected,
