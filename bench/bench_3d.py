@@ -141,11 +141,14 @@ def one_run(label, site, flight, meas, noise_hz, cfg):
             "s": elapsed}, err, b.smoothing_cov_m2
 
 
-def summary(rows, errs, covs):
+def summary(rows, errs, covs, thin: int = 1):
+    """Row summary (module doc); the pooled bound over every ``thin``-th instant of each run
+    (the bound changes slowly along a track; its quantile over all instants is slow)."""
+    covs = [c[::thin] for c in covs]
     trusted = [i for i, r in enumerate(rows) if r["trusted"]]
     p90 = float(np.percentile(np.concatenate(errs), 90))
     b90 = bound_error_quantile_m(np.concatenate(covs), 0.9)
-    out = {"runs": len(rows), "p90_m": p90, "bound_p90_m": b90, "ratio": p90 / b90,
+    out = {"runs": len(rows), "bound_thin": thin, "p90_m": p90, "bound_p90_m": b90, "ratio": p90 / b90,
            "ratio_median_per_run": float(np.median([r["ratio"] for r in rows])),
            "converged_fraction": float(np.mean([r["converged"] for r in rows])),
            "flagged_fraction": float(np.mean([not r["trusted"] for r in rows])),
@@ -163,7 +166,7 @@ def summary(rows, errs, covs):
     return out
 
 
-def summarise_saved(folder: Path):
+def summarise_saved(folder: Path, thin: int = 1):
     """Print the row summaries of the runs kept by ``--save-dir``."""
     groups = {}
     for f in sorted(folder.glob("*.npz")):
@@ -173,7 +176,7 @@ def summarise_saved(folder: Path):
         for lst, v in zip(g, (r, z["err"], z["cov"])):
             lst.append(v)
     for (row, name), acc in groups.items():
-        print(json.dumps({"row": row, "variant": name, "summary": summary(*acc)}))
+        print(json.dumps({"row": row, "variant": name, "summary": summary(*acc, thin=thin)}), flush=True)
 
 
 def main(argv=None):
@@ -183,6 +186,7 @@ def main(argv=None):
     p.add_argument("--elsewhere", type=int, default=100, help="elsewhere: scenes (default 100)")
     p.add_argument("--seed-start", type=int, default=100, help="first seed of each row (default 100)")
     p.add_argument("--baseline", action="store_true", help="also run each case with the altitude search off")
+    p.add_argument("--bound-thin", type=int, default=1, help="pooled bound over every N-th instant (default 1)")
     p.add_argument("--variants", help="comma-separated: altitude_search, baseline (overrides --baseline)")
     p.add_argument("--json", type=Path, help="write every run and the summaries here")
     p.add_argument("--save-dir", type=Path, help="also keep each run (errors, bound) here, one .npz per run")
@@ -190,7 +194,7 @@ def main(argv=None):
                    "(an interrupted bench's)")
     args = p.parse_args(argv)
     if args.summarise:
-        return summarise_saved(args.summarise)
+        return summarise_saved(args.summarise, args.bound_thin)
     variants = {"altitude_search": BackendConfig(), "baseline": BackendConfig(altitude_search_m=0.0)}
     chosen = args.variants.split(",") if args.variants else ["altitude_search"] + ["baseline"] * args.baseline
     variants = {k: variants[k] for k in chosen}
@@ -210,7 +214,7 @@ def main(argv=None):
                 print(json.dumps({"row": row, "variant": name, **r}), flush=True)
         for name in variants:
             rows = acc[name][0]
-            result[f"{row}/{name}"] = {"summary": summary(*acc[name]), "runs": rows}
+            result[f"{row}/{name}"] = {"summary": summary(*acc[name], thin=args.bound_thin), "runs": rows}
             print(json.dumps({"row": row, "variant": name, "summary": result[f"{row}/{name}"]["summary"]}),
                   flush=True)
     if args.json:
