@@ -389,7 +389,8 @@ def _reranked(problem: Problem, solution: Solution, alive, followed: int, region
             out.append(region.hypothesis(sol.x, sol.cost))
         else:
             out.append(h)
-    return out, followed
+    # alternatives that the re-solve brought onto one trajectory are one
+    return distinct_hypotheses(out, followed, config)
 
 
 def _with_clocks(site: Site, measurements: DopplerMeasurements, problem: Problem, x, config: BackendConfig):
