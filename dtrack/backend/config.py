@@ -208,6 +208,9 @@ class BackendConfig:
                                      "an offset reported lies within 10 ms at 3 sigma.", unit="s", gt=0)
     continuation_growth: float = param(1.5, "3-D continuation: the solved span grows by this factor per "
                                        "stage.", unit="1", gt=1)
+    altitude_search_m: float = param(4.0, "3-D batch: spacing of the height levels from which the best "
+                                     "track is solved again, flown level, to find the minima stacked in height "
+                                     "(0: no altitude search).", unit="m", ge=0)
 
     def __post_init__(self):
         check_params(self, "backend")
