@@ -95,8 +95,8 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
     """Levenberg-Marquardt (module doc) as a generator of work.
 
     Yields the work units (:func:`dtrack.backend.slices.lm_units`) of each
-    linearisation and of each trial step (damped solve and cost; without
-    priors the trial's linearisation, which an accepted trial hands on) just done,
+    linearisation and of each trial step (damped solve and cost; without free
+    clock offsets the trial's linearisation, which an accepted trial hands on) just done,
     and returns the :class:`Solution`.  Its numbers do not depend on how it
     is run: :func:`levenberg_marquardt` drains it in one go, the online
     tracker a bounded number of units per step (:class:`~dtrack.backend.slices.Sliced`).
@@ -107,12 +107,12 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
         raise NumericalError(f"Levenberg-Marquardt: the start holds non-finite states "
                              f"({int((~np.isfinite(x)).any(axis=1).sum())} of {len(x)})")
     linearize = _linearizer(problem)
-    # Without priors the banded linearisation's cost is problem.cost's, bit for bit
-    # (the same residuals, losses and links): a trial is then linearised at once, and
+    # The banded linearisation's cost is problem.cost's, bit for bit (the same
+    # residuals, losses, links and prior rows): a trial is then linearised at once, and
     # an accepted one is the next iteration's linearisation (one prediction of the
     # Dopplers per iteration, not two).  The units stay those of a trial and of a
     # linearisation, so a sliced run adopts its result at the same step.
-    ahead = not priors and not problem.n_clock
+    ahead = not problem.n_clock
     A, b, cost = linearize(x, priors)
     yield units
     if not np.isfinite(cost):
@@ -138,7 +138,7 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
                 continue
             trial = x + delta.reshape(x.shape)
             if ahead:
-                at_trial = linearize(trial)
+                at_trial = linearize(trial, priors)
                 trial_cost = at_trial[2]
             else:
                 trial_cost = problem.cost(trial, priors)

@@ -723,9 +723,11 @@ class Problem:
         if self.n_clock:
             bc = self.clocks[self.free_receivers] / float(self.config.clock_prior_std_s)
             cost += 0.5 * float(bc @ bc)
-        for k, mean, cov in priors:
-            e = x[k] - np.asarray(mean, dtype=float)
-            cost += 0.5 * float(e @ np.linalg.solve(np.asarray(cov, dtype=float), e))
+        # the priors' whitened rows as the linearisations have them, so that a
+        # linearisation's cost is this cost bit for bit with priors too
+        # (lm_steps hands an accepted trial's linearisation on)
+        for _, _, bp in self._prior_rows(x, priors):
+            cost += 0.5 * float(bp @ bp)
         return cost
 
     # --------------------------------------------------- spans of the problem
