@@ -230,3 +230,25 @@ def test_protection_levels_in_chunks_equal_one_pass(monkeypatch):
     monkeypatch.setattr(online, "_HPL_CHUNK", 7)
     np.testing.assert_array_equal(online.causal_protection_levels(p, cov, rows, weight, alt_p), whole)
     assert np.all(np.isfinite(whole)) and np.all(whole > 0)
+
+
+def test_releasing_the_stepping_state_keeps_the_final_track(monkeypatch):
+    """``OnlineTracker.release`` (issue 15: the final smoothing runs without the
+    smoother, the Dopplers' and the emitted columns beside it) drops nothing the
+    smoothing or the result needs: the same tracks, covariances and verdict as
+    with the tracker kept whole, on a case with outliers (the rejection's re-solve)."""
+    from dtrack.backend.tracker import run_online
+    site, f, rng = Scenario("L", "paper", 2).build()
+    meas, _, _ = simulate_dopplers(site, f, rng, DopplerSimConfig(outlier_fraction=0.05))
+    keep = meas.t_s <= 9.0
+    meas = DopplerMeasurements(meas.t_s[keep], meas.receiver[keep], meas.doppler_hz[keep])
+    cfg = BackendConfig()
+    released = run_online(site, batches_from_measurements(meas), cfg)
+    monkeypatch.setattr(OnlineTracker, "release", lambda self: None)
+    kept = run_online(site, batches_from_measurements(meas), cfg)
+    assert released.rejected == kept.rejected > 0
+    for a, b in ((released.track, kept.track), (released.online, kept.online)):
+        np.testing.assert_array_equal(a.position_m, b.position_m)
+        np.testing.assert_array_equal(a.covariance_m2, b.covariance_m2)
+    np.testing.assert_array_equal(released.online.hpl_m, kept.online.hpl_m)
+    assert released.test.passed == kept.test.passed

@@ -1071,6 +1071,25 @@ class OnlineTracker:
         smoothed = solve_batch(full, x, max_iterations=self.config.max_iterations) if smooth else None
         return res, smoothed
 
+    def release(self):
+        """Drop the stepping state once :meth:`finish` has handed its result out.
+
+        The result holds its own copies (the emitted columns, the Dopplers'
+        problem, the latest estimates); the smoother, the Dopplers' columns,
+        the emitted columns, the hypotheses and the work in progress are only
+        for stepping.  The final smoothing of a long flight then runs without
+        them beside it (issue 15: at 30 minutes the emitted columns alone are
+        6 MB, the Dopplers' 2.6 MB).  What is left: the log (``rebuilds``,
+        ``tasks``, ``consistency``, ``dropped``), the span and the batches
+        that waited (:meth:`take_backlog`).  The tracker cannot step after it.
+        """
+        self.smoother = None
+        self._rows = self.emitted = self.alternatives = self._x = None
+        self._head = None
+        self._hyps, self._queued, self._pending_alternatives = [], [], []
+        self._reinit_minima = None
+        self._tasks, self._consistency, self._startup = {}, None, None
+
 
 def causal_protection_levels(p_m, cov_mode_m2, alt_row, alt_weight, alt_p_m) -> np.ndarray:
     """``hpl_m`` of each emitted estimate: of its own mode alone, or of the

@@ -379,11 +379,7 @@ def reject_outliers(site: Site, measurements: DopplerMeasurements, problem: Prob
         res = solve_batch_bounded(pr, x) if pr.n_clock else solve_batch(pr, x, max_iterations=config.max_iterations)
         return res.solution.problem_of(pr), res
 
-    err, _ = problem.doppler_residuals(x)
-    noise = (calibration.noise_hz[problem.receiver_index] if calibration is not None
-             else np.full(len(err), config.noise_hz))
-    # a Doppler's own error: its noise and the vertical motion's
-    keep = np.abs(err) <= config.reject_sigma * np.sqrt(noise ** 2 + problem.vertical_variance_hz2())
+    keep = _inlier_mask(problem, x, config, calibration)
     n_rejected = int((~keep).sum())
     if config.reject_sigma <= 0 or n_rejected == 0:
         return (*solved(problem), 0)
@@ -392,6 +388,7 @@ def reject_outliers(site: Site, measurements: DopplerMeasurements, problem: Prob
     inliers = DopplerMeasurements(measurements.t_s[keep], measurements.receiver[keep],
                                   measurements.doppler_hz[keep])
     pr = build_problem(site, inliers, config, step_s=problem.grid.step_s)
+    del inliers, keep  # the problem holds its own arrays (a long flight's solve needs its memory)
     if pr.grid.n != problem.grid.n or abs(pr.grid.t0_s - problem.grid.t0_s) > 1e-9:
         # rejection at the very ends changed the grid: keep the robust solution
         return (*solved(problem), 0)
@@ -399,6 +396,20 @@ def reject_outliers(site: Site, measurements: DopplerMeasurements, problem: Prob
     if calibration is not None:
         pr = apply_calibration(pr, calibration)
     return (*solved(pr), n_rejected)
+
+
+def _inlier_mask(problem: Problem, x, config: BackendConfig, calibration: Calibration | None) -> np.ndarray:
+    """The Dopplers of :func:`reject_outliers` kept: residual at ``x`` within
+    ``config.reject_sigma`` of its own error (its noise and the vertical motion's).
+
+    A function of its own so that the residuals' temporaries (the Jacobian
+    terms :meth:`Problem.doppler_residuals` returns beside them, 64 bytes a
+    Doppler: 7 MB on a 30-minute flight) are gone before the re-solve.
+    """
+    err = problem.doppler_residuals(x)[0]
+    noise = (calibration.noise_hz[problem.receiver_index] if calibration is not None
+             else np.full(len(err), config.noise_hz))
+    return np.abs(err) <= config.reject_sigma * np.sqrt(noise ** 2 + problem.vertical_variance_hz2())
 
 
 def _reranked(problem: Problem, solution: Solution, alive, followed: int, region, config: BackendConfig):
@@ -589,6 +600,7 @@ def _smooth_online(site: Site, tracker: OnlineTracker, config: BackendConfig) ->
     """The whole smoothed track of an online segment: LM from its online estimates."""
     t0 = time.perf_counter()
     online, _ = tracker.finish(smooth=False)
+    tracker.release()  # its stepping state: the result holds what the smoothing needs
     online = inflate_by_misfit(online, config)
     t_online = time.perf_counter()
     # the final smoothing models the vertical motion, as batch does
