@@ -114,8 +114,8 @@ class OnlineResult:
 #: default 1e-4 (meant for the initialiser's starts) only held the first three or four
 #: Gauss-Newton steps back: measured on the 2-minute curve flight's 58 re-solves, 611
 #: iterations in all with 1e-4, 533 with 1e-6, 497 with 1e-8, 504 with 1e-10, the
-#: solutions 1e-5 m apart (the tolerance's own spread).  A step that does not descend
-#: raises it as ever.
+#: positions 3e-5 m apart at the median, 0.9 mm at most (the 1e-9 tolerance's own
+#: spread).  A step that does not descend raises it as ever.
 CONSISTENCY_LAMBDA0 = 1e-8
 
 
