@@ -109,6 +109,16 @@ class OnlineResult:
     hypothesis_best: int = 0
 
 
+#: The consistency re-solve's first LM damping (``lm_steps``' ``lambda0``).  It starts
+#: from the smoother's estimates of the same Dopplers, near the minimum, where the
+#: default 1e-4 (meant for the initialiser's starts) only held the first three or four
+#: Gauss-Newton steps back: measured on the 2-minute curve flight's 58 re-solves, 611
+#: iterations in all with 1e-4, 533 with 1e-6, 497 with 1e-8, 504 with 1e-10, the
+#: positions 3e-5 m apart at the median, 0.9 mm at most (the 1e-9 tolerance's own
+#: spread).  A step that does not descend raises it as ever.
+CONSISTENCY_LAMBDA0 = 1e-8
+
+
 class Columns:
     """Named columns that grow by appending, stored in compact arrays.
 
@@ -586,7 +596,8 @@ class OnlineTracker:
         seed_cov = np.diag(np.r_[np.full(d, cfg.seed_prior_position_std_m ** 2),
                                  np.full(d, cfg.seed_prior_velocity_std_mps ** 2)])
         priors = [(0, x0[0], seed_cov)]
-        sol = yield from lm_steps(pr, x0, priors=priors, max_iterations=cfg.max_iterations)
+        sol = yield from lm_steps(pr, x0, priors=priors, max_iterations=cfg.max_iterations,
+                                  lambda0=CONSISTENCY_LAMBDA0)
         k = self._grid_index(t_s) - k_first
         cov = marginal_covariances(pr, sol.x, priors=priors, states=[k])[0][:d, :d]
         yield lm_units(n)
@@ -1059,6 +1070,25 @@ class OnlineTracker:
                            hypotheses=[replace(h) for h in self._hyps], hypothesis_best=self._active)
         smoothed = solve_batch(full, x, max_iterations=self.config.max_iterations) if smooth else None
         return res, smoothed
+
+    def release(self):
+        """Drop the stepping state once :meth:`finish` has handed its result out.
+
+        The result holds its own copies (the emitted columns, the Dopplers'
+        problem, the latest estimates); the smoother, the Dopplers' columns,
+        the emitted columns, the hypotheses and the work in progress are only
+        for stepping.  The final smoothing of a long flight then runs without
+        them beside it (issue 15: at 30 minutes the emitted columns alone are
+        6 MB, the Dopplers' 2.6 MB).  What is left: the log (``rebuilds``,
+        ``tasks``, ``consistency``, ``dropped``), the span and the batches
+        that waited (:meth:`take_backlog`).  The tracker cannot step after it.
+        """
+        self.smoother = None
+        self._rows = self.emitted = self.alternatives = self._x = None
+        self._head = None
+        self._hyps, self._queued, self._pending_alternatives = [], [], []
+        self._reinit_minima = None
+        self._tasks, self._consistency, self._startup = {}, None, None
 
 
 def causal_protection_levels(p_m, cov_mode_m2, alt_row, alt_weight, alt_p_m) -> np.ndarray:
