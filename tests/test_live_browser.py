@@ -147,10 +147,12 @@ def test_live_page_follows_truth(capture, tmp_path):
         assert live.wait(60) == 0
         out = tmp_path / "sess" / "out"
         summary = json.loads((out / "summary.json").read_text())
-        # a short test capture: trusted, or untrusted only for being short, or because the
-        # data leave an end of the track unchecked (this flight's rx3 echo ends at 16 s of
-        # 18: `dtrack track` on the capture itself says the same)
-        assert summary["trustworthy"] or all("too short a capture" in w or "at an end of the track, it rests on" in w
+        # a short test capture: trusted, or untrusted only for being short (a mirror that the
+        # search of all its data found, or a segment too short that was not searched), or
+        # because the data leave an end of the track unchecked (this flight's rx3 echo ends at
+        # 16 s of 18: `dtrack track` on the capture itself says the same)
+        assert summary["trustworthy"] or all("too short a capture" in w or "unresolved ambiguity" in w
+                                             or "at an end of the track, it rests on" in w
                                              for w in summary["why"]), summary["why"]
         _replayed_equal(tmp_path / "sess" / "capture", out, tmp_path)
     finally:

@@ -137,10 +137,20 @@ class BackendConfig:
                                  "costs the same at any point of the flight.", unit="s", gt=0)
     chi2_confidence: float = param(0.999, "Confidence of the chi-square test of the final cost.", unit="1",
                                    gt=0, lt=1)
-    min_trust_span_s: float = param(10.0, "A track over fewer seconds of data is not trustworthy (summary.json "
-                                    "why: too short a capture): early in a flight a mirror trajectory explains "
-                                    "the Dopplers nearly as well, and the covariance does not show it "
-                                    "(README, capture length: 33-80 % right below 10 s).", unit="s", ge=0)
+    min_trust_span_s: float = param(10.0, "Multi-target: a target's track over fewer seconds of data is not "
+                                    "trustworthy (why: too short a track): early in a flight a mirror "
+                                    "trajectory explains the Dopplers nearly as well, and the covariance does "
+                                    "not show it (README, capture length: 33-80 % right below 10 s).",
+                                    unit="s", ge=0)
+    ambiguity_search_span_s: float = param(10.0, "A track segment over fewer seconds of data gets a global "
+                                           "search of all its data for other trajectories (the initialiser on "
+                                           "every Doppler, each minimum solved on the final problem); one that "
+                                           "explains the data within ln(1/risk) makes the track untrustworthy "
+                                           "(why: unresolved ambiguity), and a segment that is not searched "
+                                           "(3-D, free clock offsets) is untrustworthy as too short a "
+                                           "capture (early in a flight a mirror trajectory explains the "
+                                           "Dopplers nearly as well, and the covariance does not show it).",
+                                           unit="s", ge=0)
     max_rejected_fraction: float = param(0.1, "A track for which more than this share of the Dopplers was "
                                          "rejected as gross outliers is not trustworthy (a receiver following "
                                          "another echo, a wrong noise level).", unit="1", ge=0, le=1)

@@ -126,6 +126,10 @@ class TrackerResult:
     #: index of the one the track follows.
     hypotheses: list = field(default_factory=list)
     hypothesis_best: int = 0
+    #: Whether ``hypotheses`` hold the minima of a global search of all the
+    #: segment's data (:func:`final_hypotheses`: tracks shorter than
+    #: ``ambiguity_search_span_s``).
+    searched_whole_span: bool = False
 
     @property
     def n_states(self) -> int:
@@ -146,8 +150,11 @@ class TrackerResult:
         another trajectory explains the data nearly as well (an unresolved
         mirror: :func:`~dtrack.backend.integrity.unresolved_alternatives`); the
         track leaves the initialiser's region by more than the region prior
-        allows at the integrity risk (penalty above ``ln(1/risk)``); fewer than
-        ``min_trust_span_s`` seconds of data (too short a capture);
+        allows at the integrity risk (penalty above ``ln(1/risk)``); a segment
+        shorter than ``ambiguity_search_span_s`` whose data could not be
+        searched whole for other trajectories (too short a capture: 3-D, or
+        free clock offsets; otherwise :func:`final_hypotheses` searched them
+        and an alternative found is an unresolved ambiguity);
         an end of the track that rests on no redundant Doppler
         (:meth:`_unchecked_ends`);
         a receiver whose estimated noise the data cannot tell from a misfit
@@ -197,10 +204,13 @@ class TrackerResult:
                 why.append(f"{where}the track leaves the region the receivers cover by up to {e:.0f} m "
                            "(its prior makes such a track improbable; a far-off minimum can fit slow Dopplers)")
         why.extend(self._unchecked_ends())
-        span = float(self.track.t_s[-1] - self.track.t_s[0]) if len(self.track.t_s) else 0.0
-        if span < config.min_trust_span_s:
-            why.append(f"too short a capture: {span:.1f} s of track, fewer than {config.min_trust_span_s:g} s "
-                       "(a mirror trajectory may explain the data as well)")
+        for i, part in enumerate(self.segments or [self]):
+            span = float(part.track.t_s[-1] - part.track.t_s[0]) if len(part.track.t_s) else 0.0
+            if span < config.ambiguity_search_span_s and not part.searched_whole_span:
+                where = f"segment {i}: " if self.segments else ""
+                why.append(f"{where}too short a capture: {span:.1f} s of track, fewer than "
+                           f"{config.ambiguity_search_span_s:g} s, and its data were not searched whole for "
+                           "other trajectories (a mirror trajectory may explain the data as well)")
         return not why, why
 
     def _unchecked_ends(self) -> list[str]:
@@ -401,6 +411,59 @@ def reject_outliers(site: Site, measurements: DopplerMeasurements, problem: Prob
     return (*solved(pr), n_rejected)
 
 
+def final_hypotheses(problem: Problem, solution: Solution, hypotheses, followed: int, region,
+                     config: BackendConfig) -> tuple[list, int, bool]:
+    """The hypotheses the verdict and the protection level weigh, all ranked on
+    the final problem.
+
+    The alternatives carried to the end (batch: every continued minimum;
+    online: those of the last re-check) were ranked on the problem they were
+    solved on (the configured noise, before calibration and outlier
+    rejection), the final solution on the final one: their rank differences
+    compare unlike costs.  So every alternative is solved again on the final
+    problem (:func:`_reranked`).
+
+    A segment shorter than ``ambiguity_search_span_s`` also gets a global
+    search of all its data: the initialiser (:func:`~dtrack.backend.initialiser.initialise`)
+    on the final problem with a horizon that holds every Doppler, each
+    distinct minimum solved by Levenberg-Marquardt on that problem.  Early in
+    a flight a mirror trajectory can explain the Dopplers nearly as well;
+    where one does, it is found here and ranked within ``ln(1/risk)``
+    (:func:`~dtrack.backend.integrity.unresolved_alternatives`), instead of
+    every short track being distrusted whatever its data say.  2-D only and
+    not with free clock offsets: the initialiser's starts hold no offsets,
+    and in 3-D the minima stacked in height need the altitude search, which
+    the online tracker does not run (a 3-D segment that short stays too short
+    a capture).
+
+    Returns
+    -------
+    alive : list of Hypothesis
+        Distinct, the followed one ranked at ``solution``; empty when there
+        was nothing to weigh (one hypothesis, no search).
+    followed : int
+    searched : bool
+        Whether the global search ran.
+    """
+    alive, followed = (distinct_hypotheses(hypotheses, followed, config) if hypotheses else
+                       ([region.hypothesis(solution.x, solution.cost)], 0))
+    span = float(problem.grid.t_s[-1] - problem.grid.t_s[0]) if problem.grid.n else 0.0
+    searched = False
+    if span < config.ambiguity_search_span_s and problem.dim == 2 and not problem.n_clock:
+        t = problem.true_t_s
+        init = initialise(problem, horizon_s=float(t.max() - t.min()) + problem.grid.step_s)
+        for h in init.minima:
+            sol = levenberg_marquardt(problem, extend_by_dead_reckoning(problem, h.x),
+                                      max_iterations=config.max_iterations)
+            alive.append(region.hypothesis(sol.x, sol.cost))
+        searched = True
+    if len(alive) < 2:
+        return ([], 0, searched) if not hypotheses else (alive, followed, searched)
+    if problem.n_clock:
+        return alive, followed, searched
+    return (*_reranked(problem, solution, alive, followed, region, config), searched)
+
+
 def _reranked(problem: Problem, solution: Solution, alive, followed: int, region, config: BackendConfig):
     """The hypotheses ranked again on the final (calibrated) problem, the track kept.
 
@@ -499,8 +562,7 @@ def run_batch(site: Site, measurements: DopplerMeasurements, config: BackendConf
     alive, followed = distinct_hypotheses(hyps, top, config)
     t1 = time.perf_counter()
     problem, final, rejected, clock, calib = _with_clocks(site, measurements, problem, states[top], config)
-    if problem.dim == 3 and len(alive) > 1:
-        alive, followed = _reranked(problem, final.solution, alive, followed, region, config)
+    alive, followed, searched = final_hypotheses(problem, final.solution, alive, followed, region, config)
     t2 = time.perf_counter()
     test = chi_square_test(problem, final.solution.cost, config.chi2_confidence)
     return TrackerResult(problem, init, final.solution, final.covariance, test, rejected,
@@ -508,7 +570,7 @@ def run_batch(site: Site, measurements: DopplerMeasurements, config: BackendConf
                           "calibration_and_covariance": t2 - t1, "covariance": final.covariance_s, "total": t2 - t0},
                          track_from_states(problem, final.solution.x, final.covariance, alive, followed),
                          starts_tried_costs=tried, clock=clock, calibration=calib, hypotheses=alive,
-                         hypothesis_best=followed)
+                         hypothesis_best=followed, searched_whole_span=searched)
 
 
 def run_online(site: Site, batches: Iterable[MeasurementBatch], config: BackendConfig) -> TrackerResult:
@@ -600,14 +662,16 @@ def _smooth_online(site: Site, tracker: OnlineTracker, config: BackendConfig) ->
     problem, smoothed, rejected, clock, calib = _with_clocks(site, meas, problem, smoothed.solution.x, config)
     t1 = time.perf_counter()
     test = chi_square_test(problem, smoothed.solution.cost, config.chi2_confidence)
-    alive, followed = (distinct_hypotheses(online.hypotheses, online.hypothesis_best, config)
-                       if online.hypotheses else ([], 0))
+    alive, followed, searched = final_hypotheses(problem, smoothed.solution, online.hypotheses,
+                                                 online.hypothesis_best, online.init.region, config)
+    t2 = time.perf_counter()
     return TrackerResult(problem, online.init, smoothed.solution, smoothed.covariance, test, rejected,
-                         {"initialiser": online.init.elapsed_s, "total": t1 - t0 + tracker.elapsed_s,
-                          "online": t_online - t0 + tracker.elapsed_s, "final_smoothing": t1 - t_online},
+                         {"initialiser": online.init.elapsed_s, "total": t2 - t0 + tracker.elapsed_s,
+                          "online": t_online - t0 + tracker.elapsed_s, "final_smoothing": t1 - t_online,
+                          "final_hypotheses": t2 - t1},
                          track_from_states(problem, smoothed.solution.x, smoothed.covariance, alive, followed),
                          online=online, measurements=meas, clock=clock, calibration=calib, hypotheses=alive,
-                         hypothesis_best=followed)
+                         hypothesis_best=followed, searched_whole_span=searched)
 
 
 def _batch_segments(site: Site, measurements: DopplerMeasurements, config: BackendConfig) -> TrackerResult:
