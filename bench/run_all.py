@@ -39,6 +39,7 @@ ARGS = {
     "clock_offset": ([], ["--seeds", "1-2", "--lengths-s", "4,8,12"]),
     "batch_unaligned": ([], ["--flights", "L", "--seeds", "2"]),
     "final_smoothing": ([], ["--minutes", "1,4"]),
+    "short_captures": ([], ["--seeds", "1", "--lengths-s", "4,8"]),
     "scenes": (["--seeds", "0-299", "--jobs", "2"],
                ["--seeds", "0-7", "--jobs", "2", "--results", str(ROOT / "out" / "bench_scenes_quick" / "results"),
                 "--work", str(ROOT / "out" / "bench_scenes_quick" / "cases")]),

@@ -55,7 +55,7 @@ from dtrack.backend.calibration import MIN_DOF, MISFIT_OVERLAP_FACTOR, Calibrati
 from dtrack.backend.calibration import apply as apply_calibration
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.graph import Problem, build_problem, check_observable
-from dtrack.backend.hypotheses import best, distinct
+from dtrack.backend.hypotheses import Hypothesis, best, distinct
 from dtrack.backend.integrity import (causal_normalised_residuals, long_run_variance_factors,
                                       track_protection_levels, unresolved_alternatives, unresolved_margin)
 from dtrack.backend.initialiser import (ChiSquareTest, InitResult, altitude_search, altitude_separation_m,
@@ -459,9 +459,18 @@ def final_hypotheses(problem: Problem, solution: Solution, hypotheses, followed:
         searched = True
     if len(alive) < 2:
         return ([], 0, searched) if not hypotheses else (alive, followed, searched)
-    if problem.n_clock:
-        return alive, followed, searched
+    if problem.dim == 2 and problem.n_clock:
+        return alive, followed, searched     # the alternatives' states hold no offsets
+    # an online re-check's states end where its data ended: continued (or cut) onto the final grid
+    alive = [h if i == followed or len(h.x) == problem.n_states else
+             Hypothesis(_on_grid(problem, h.x), h.cost, h.rank) for i, h in enumerate(alive)]
     return (*_reranked(problem, solution, alive, followed, region, config), searched)
+
+
+def _on_grid(problem: Problem, x) -> np.ndarray:
+    """States ``x`` on ``problem``'s grid: cut, or continued by dead reckoning."""
+    n = problem.n_states
+    return x[:n] if len(x) >= n else extend_by_dead_reckoning(problem, x)
 
 
 def _reranked(problem: Problem, solution: Solution, alive, followed: int, region, config: BackendConfig):
