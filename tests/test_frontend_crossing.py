@@ -176,3 +176,66 @@ def test_the_car_capture_of_v1_real_is_gone():
         got = np.zeros(len(t), dtype=bool)
         got[k[err < 1.5]] = True
         assert (got & seen & with_car).sum() >= 0.9 * (seen & with_car).sum(), rid
+
+
+MERGE = Path(__file__).parent / "data" / "crossing_merge_l10_v2_real.npz"
+
+
+def _replay_merge(tag, flight_name, seed):
+    """The recorded detections of one receiver, replayed through a fresh
+    tracker: the taken Dopplers' errors against the drone's and the car's
+    window-mean truths, and whether the drone was resolved (Hz, per taken row)."""
+    data = np.load(MERGE)
+    site, flight, _ = Scenario(flight_name, "paper", seed, dynamics="real").build()
+    t_grid = np.arange(0.0, flight.duration_s + 1e-9, 0.01)
+    drone = Truth(t_grid, flight.position_at(t_grid))
+    start = float(data[tag + "_mover_start_s"])
+    car_at, length = mover_trajectory("car", float(data[tag + "_duration_s"]))
+    t_car = np.arange(0.0, length, 0.01)
+    car = Truth(t_car + start, car_at(t_car))
+    t = data[tag + "_instants_s"]
+    t = t[(t - T / 2 >= 0) & (t + T / 2 <= flight.duration_s)]
+    td, fd, sd = data[tag + "_t_s"], data[tag + "_doppler_hz"], data[tag + "_snr_db"]
+    f_drone = true_window_mean_doppler_hz(site, drone, t, 0, T)
+    with_car = (t - T / 2 >= start) & (t + T / 2 <= start + length)
+    f_car = np.full(len(t), np.nan)
+    f_car[with_car] = true_window_mean_doppler_hz(site, car, t[with_car], 0, T)
+    trk = DopplerTracker(CFG)
+    taken = []
+    for k, tk in enumerate(t):
+        sel = np.isclose(td, tk, atol=1e-6)
+        st = trk.step(tk, fd[sel], sd[sel])
+        for tc, fc, _ in st.confirmed:
+            taken.append((int(np.argmin(np.abs(t - tc))), fc))
+        if np.isfinite(st.f_hz):
+            taken.append((k, st.f_hz))
+    k, f = np.array(taken).T
+    k = k.astype(int)
+    return f - f_drone[k], f - f_car[k], np.abs(f_drone[k] - f_car[k]) >= CFG.crossing_hz, len(t)
+
+
+def test_a_merged_peak_of_a_stronger_drone_echo_keeps_the_track():
+    """L seed 10 rx1 (250 kS/s capture of the end-to-end bench, the drone's
+    echo 19-23 dB, the car's 15-19 dB): the two merge for 0.35 s near
+    -32 Hz, the car's Doppler rate three times the drone's.  Before, the
+    merged peak counted as the car's, the track coasted and was then handed
+    to the car, which it followed for 3.4 s (62 rows); now the track takes
+    the merged peak (the stronger echo's) as ambiguous and stays on the drone."""
+    e_drone, e_car, resolved, n = _replay_merge("l10", "L", 10)
+    on_car = np.isfinite(e_car) & (np.abs(e_car) < np.abs(e_drone)) & (np.abs(e_drone) > 2.0)
+    assert on_car.sum() == 0
+    # the drone's echo is followed where it is resolved from the car's
+    assert (np.abs(e_drone[resolved]) < 2.0).mean() >= 0.95
+    assert len(e_drone) >= 0.85 * n
+
+
+def test_a_merged_peak_of_a_stronger_car_echo_does_not_take_the_track():
+    """V seed 2 rx1: the drone's echo (14-19 dB) passes through the car's
+    (25-28 dB) at 30 Hz/s against 12.  The merged peak is the car's (a
+    merged peak lies nearer the stronger echo): taking it would bend the
+    track onto the car; the track coasts through instead and goes on with
+    the drone."""
+    e_drone, e_car, resolved, n = _replay_merge("v2", "V", 2)
+    on_car = np.isfinite(e_car) & (np.abs(e_car) < np.abs(e_drone)) & (np.abs(e_drone) > 2.0)
+    assert on_car.sum() <= 1
+    assert (np.abs(e_drone[resolved]) < 2.0).mean() >= 0.95

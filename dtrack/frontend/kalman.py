@@ -289,6 +289,7 @@ class DopplerTracker:
         # updated, does not move it), the reference of reach_hz
         self.anchor = None
         self.noise = AdaptiveRateNoise(config.hop_s, config.track_q_adapt_s, config.track_q_max_scale)
+        self.snr_recent: list[float] = []   # SNRs (dB) of the track's last detections outside crossings
 
     def _sigma(self, snr_db):
         return float(measurement_sigma_hz(snr_db, self.c.window_s, self.c.meas_sigma_scale,
@@ -332,19 +333,23 @@ class DopplerTracker:
                     for j, tent in claims.items():
                         lone[j] = len(tent.t_s) < 2
                     eligible &= ~lone
-                # A detection that continues another established mover whose
-                # Doppler rate the drone cannot have is not the drone's.
-                for j, tent in claims.items():
-                    if self._is_other(tent):
-                        eligible[j] = False
                 # Another mover's echo unresolved from the track's: the
                 # detection may be a merged or pulled peak (module doc).
-                crossing = c.crossing_hz > 0 and any(
-                    abs(pred - self.x[0]) <= self._unresolved_hz(tent) for tent, pred in self._others_predicted(t_s))
+                unresolved = {id(tent) for tent, pred in self._others_predicted(t_s)
+                              if c.crossing_hz > 0 and abs(pred - self.x[0]) <= self._unresolved_hz(tent)}
+                crossing = bool(unresolved)
+                # A detection that continues another established mover is not
+                # the drone's, unless the track's echo merges with that
+                # mover's and is the stronger (:meth:`_merged_is_mine`).
+                for j, tent in claims.items():
+                    if self._is_other(tent) and not (id(tent) in unresolved and self._merged_is_mine(t_s, tent)):
+                        eligible[j] = False
                 inside = np.flatnonzero(eligible)
                 if inside.size:
                     j = inside[np.argmin(np.abs(nu[inside]) / np.sqrt(S[inside]))]
                     self._update(cand_hz[j], cand_snr_db[j], ambiguous=crossing)
+                    if not crossing:
+                        self.snr_recent = (self.snr_recent + [float(cand_snr_db[j])])[-6:]
                     self.t_update = t_s
                     self.anchor = (t_s, float(self.x[0]), float(self.x[1]), float(np.sqrt(self.P[1, 1])))
                     out.f_hz, out.snr_db, out.ambiguous = float(cand_hz[j]), float(cand_snr_db[j]), crossing
@@ -372,6 +377,26 @@ class DopplerTracker:
         c = self.c
         return len(tent.t_s) >= c.confirm_hits and (
             tent.concurrent >= 2 or abs(tent.rate() - self.x[1]) > c.max_doppler_rate_hz_s / 2)
+
+    def _merged_is_mine(self, t_s, tent) -> bool:
+        """Whether the one peak of the track's echo merged with another
+        mover's (``tent``, unresolved from the track) is the track's to take,
+        as an ambiguous detection.
+
+        Two tones closer than the main lobe give one peak, which lies nearer
+        the stronger one's frequency; so it is the track's when the track's
+        echo was the stronger (the mean power of its last detections outside
+        crossings against the mover's), and the track took its own echo at
+        the last instant (a coasting track whose stale prediction drifted onto
+        another mover's echo has no echo to merge with: U seed 6 rx2).  Else
+        the track coasts through the crossing.  Before, the track always
+        coasted, and a crossing of a stronger drone echo ended with the
+        coasting track handed to the car (issue 16, L seed 10 rx1)."""
+        if t_s - self.t_update > 1.5 * self.c.hop_s + 1e-9 or not self.snr_recent:
+            return False
+        mine = np.mean(10.0 ** (np.asarray(self.snr_recent) / 10.0))
+        other = np.mean(10.0 ** (np.asarray(tent.snr_db[-6:]) / 10.0))
+        return bool(mine >= other)
 
     def _unresolved_hz(self, tent) -> float:
         """How close to a mover's echo the drone's is not resolved from it:
@@ -528,6 +553,7 @@ class DopplerTracker:
             self.t_last = ts[k]
             self._update(fs[k], ss[k])
         self.t_update = t_s
+        self.snr_recent = [float(v) for v in ss[-6:]]
         if self.anchor is None:
             self.anchor = (t_s, float(self.x[0]), float(self.x[1]), float(np.sqrt(self.P[1, 1])))
         self.track_id += 1
