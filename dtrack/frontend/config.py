@@ -108,6 +108,10 @@ class FrontendConfig:
                                   "the track's detections count as ambiguous (sigma at least crossing_width / "
                                   "(2 window_s), no process-noise adaptation) (0 disables).", unit="1/window_s",
                                   ge=0)
+    merge_margin_db: float = param(3.0, "While another mover's echo is unresolved from the track's, the one peak "
+                                   "it claims is taken by the track (as ambiguous) when the track's echo was this "
+                                   "much stronger than the mover's (median SNRs of their last six detections); "
+                                   "else the track coasts (kalman.DopplerTracker._merged_is_mine).", unit="dB")
     window_mean_correction: bool = param(True, "Smoothed output: add T^2 f'' (1/12 - m2) / 2 (m2 the taper's "
                                          "second moment), turning the taper-weighted mean Doppler that a CAF "
                                          "peak measures into the window mean of the contract "

@@ -51,7 +51,11 @@ window), a detection the track takes may be a merged peak or one pulled by
 the stronger echo: it is *ambiguous*, its sigma raised to at least
 ``crossing_hz / 2`` (:func:`ambiguous_sigma_hz`) and it does not adapt the
 process noise, so it cannot bend the track's Doppler rate toward the other
-mover's; the smoother treats it the same way.  Its
+mover's; the smoother treats it the same way.  A peak such a mover claims is
+the track's (taken as ambiguous) when the track took its own echo at the last
+instant and that echo was the stronger (:meth:`DopplerTracker._merged_is_mine`:
+two unresolved tones give one peak nearer the stronger one); else the track
+coasts through the crossing.  Its
 filtered state is the online output; :func:`rts_smooth` gives the batch
 (smoothed) output over each track's span.
 """
@@ -385,18 +389,22 @@ class DopplerTracker:
 
         Two tones closer than the main lobe give one peak, which lies nearer
         the stronger one's frequency; so it is the track's when the track's
-        echo was the stronger (the mean power of its last detections outside
-        crossings against the mover's), and the track took its own echo at
+        echo was the stronger by ``merge_margin_db`` (its last detections
+        outside crossings against the mover's: 3 dB puts the peak of two
+        merged tones, near their power-weighted mean Doppler, within a third
+        of their separation from the stronger), and the track took its own echo at
         the last instant (a coasting track whose stale prediction drifted onto
-        another mover's echo has no echo to merge with: U seed 6 rx2).  Else
+        another mover's echo has no echo to merge with: U seed 6 rx2).  The
+        strengths are the median SNRs (dB) of the last six detections: a
+        split peak's SNR is now and then 15 dB above its echo's.  Else
         the track coasts through the crossing.  Before, the track always
         coasted, and a crossing of a stronger drone echo ended with the
         coasting track handed to the car (issue 16, L seed 10 rx1)."""
         if t_s - self.t_update > 1.5 * self.c.hop_s + 1e-9 or not self.snr_recent:
             return False
-        mine = np.mean(10.0 ** (np.asarray(self.snr_recent) / 10.0))
-        other = np.mean(10.0 ** (np.asarray(tent.snr_db[-6:]) / 10.0))
-        return bool(mine >= other)
+        # medians: a split or line-pulled peak's SNR is now and then 15 dB
+        # above its echo's, and one such must not decide
+        return bool(np.median(self.snr_recent) >= np.median(tent.snr_db[-6:]) + self.c.merge_margin_db)
 
     def _unresolved_hz(self, tent) -> float:
         """How close to a mover's echo the drone's is not resolved from it:
