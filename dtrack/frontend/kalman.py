@@ -53,9 +53,9 @@ the stronger echo: it is *ambiguous*, its sigma raised to at least
 process noise, so it cannot bend the track's Doppler rate toward the other
 mover's; the smoother treats it the same way.  A peak such a mover claims is
 the track's (taken as ambiguous) when the track took its own echo at the last
-instant and that echo was the stronger (:meth:`DopplerTracker._merged_is_mine`:
-two unresolved tones give one peak nearer the stronger one); else the track
-coasts through the crossing.  Its
+instant and that echo was ``merge_margin_db`` stronger
+(:meth:`DopplerTracker._merged_is_mine`: two unresolved tones give one peak
+nearer the stronger one); else the track coasts through the crossing.  Its
 filtered state is the online output; :func:`rts_smooth` gives the batch
 (smoothed) output over each track's span.
 """
