@@ -267,6 +267,50 @@ def test_birth_score_at_low_noise_is_set_by_the_noise_not_the_grid():
     assert worst_coarse > 2.0          # the grid alone overstates it (what the refinement is for)
 
 
+def test_birth_gain_prefers_one_mover_to_a_mixture_that_fits_every_receiver():
+    """Issue 10, walker-car seed 100 (four receivers): a birth candidate of the walker's echoes at
+    rx2 and the drone's at rx3 and rx4 is solved within the noise by one trajectory, and grown over
+    every receiver (MultiTracker.grow) it also finds echoes at rx1 (the walker's): both candidates
+    are confirmed at all four receivers, and cost per degree of freedom within 15 % of each other.
+    What tells them apart is the association's log-likelihood (MultiTracker.birth_gain): the
+    drone's own candidate explains more scans, each at its noise, and gains more by far; recomputed
+    here from its definition, sum of log(P_D N(r; s) / lambda) over the hits plus log(1 - P_D) per
+    miss."""
+    from dtrack.backend.multi import Mover, MultiTracker, _site_at, predict_dopplers
+    from dtrack.backend.tracker import run_batch
+    site, movers, rng = make_scene("walker-car", 100, layout="four-receivers", duration_s=15.0)
+    det, src = simulate_detections(site, movers, rng, 15.0)
+    mt = MultiTracker(site, det, BackendConfig(mode="batch"))
+    span = (det.t_s >= 3.5) & (det.t_s <= 9.0)
+
+    def candidate(parts):
+        rows = np.flatnonzero(span & np.any([(src == m) & (det.receiver == r) for m, r in parts], axis=0))
+        res = run_batch(_site_at(site, site.target_altitude_m), mt.measurements(rows), mt.config, step_s=mt.step_s)
+        assert res.test.passed                     # three receivers alone do not reject the mixture
+        mover = Mover(-1, site.target_altitude_m, rows, res.problem.grid.t_s.copy(), res.solution.x,
+                      res.solution.cost, test=res.test)
+        return mt.grow(mover)
+
+    (pure, pure_at), (mixed, mixed_at) = candidate([(0, "rx2"), (0, "rx3"), (0, "rx4")]), \
+        candidate([(1, "rx2"), (0, "rx3"), (0, "rx4")])
+    assert pure_at == mixed_at == list(site.receiver_ids)
+    assert np.mean(src[pure.rows] == 0) > 0.95
+    assert np.mean(src[mixed.rows] == 1) > 0.3      # the grown mixture holds the walker at two receivers
+    per_dof = [m.test.statistic / m.test.dof for m in (pure, mixed)]
+    assert abs(per_dof[1] / per_dof[0] - 1) < 0.15
+    p_d, lam, s = mt.multi.detection_probability, mt.clutter_density(), mt.config.noise_hz
+
+    def gain(m):
+        r = det.doppler_hz[m.rows] - predict_dopplers(site, m, det.t_s[m.rows], mt.rx_index[m.rows], 0.5)
+        hit = np.log(p_d * np.exp(-0.5 * (r / s) ** 2) / (np.sqrt(2 * np.pi) * s) / lam)
+        n_scans = (round((m.t_s[-1] - m.t_s[0]) / mt.step_s) + 1) * len(site.receivers)
+        return hit.sum() + (n_scans - len(m.rows)) * np.log(1 - p_d)
+
+    for m in (pure, mixed):
+        assert mt.birth_gain(m) == pytest.approx(gain(m), rel=1e-9)
+    assert mt.birth_gain(pure) - mt.birth_gain(mixed) > 100.0
+
+
 def test_several_flying_movers_the_drone_is_the_one_at_the_site_altitude():
     """Two drones: both are explained far better in the air than on the ground, by ratios that
     depend on their geometry (the second drone's is the larger here).  The drone is the one

@@ -50,7 +50,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from dtrack.backend.association import assign_detections, doppler_crossings, doppler_tracklets
+from dtrack.backend.association import assign_detections, doppler_crossings, doppler_tracklets, pairing_cost
 from dtrack.backend.batch import solve_batch
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.graph import build_problem, check_observable
@@ -93,10 +93,13 @@ class MultiConfig:
     max_iterations: int = param(30, "Association / trajectory iterations after each birth.", unit="count", ge=1)
     birth_horizon_s: float = param(5.0, "Shortest overlap of the tracklets of a birth proposal.", unit="s",
                                    gt=0)
+    birth_short_horizon_s: float = param(2.5, "When no proposal overlapping birth_horizon_s is born, proposals "
+                                         "overlapping this long are tried (their growth over every receiver "
+                                         "checks them; MultiTracker.birth).", unit="s", gt=0)
     birth_max_s: float = param(12.0, "A proposal is scored and solved on at most this much of its overlap "
                                "(a short span is ambiguous: mirror trajectories).", unit="s", gt=0)
-    birth_solves: int = param(2, "Best-scored proposals solved by the batch tracker per birth.", unit="count",
-                              ge=1)
+    birth_solves: int = param(2, "Best-scored proposals of each size (receivers) solved by the batch tracker "
+                              "per birth.", unit="count", ge=1)
     birth_margin_m: float = param(40.0, "Births are searched over the receivers' box grown by this (movers on "
                                   "roads beside the site).", unit="m", ge=0)
     birth_init_keep: int = param(3, "Initialiser candidates refined per birth proposal (init_keep of a birth).",
@@ -105,6 +108,9 @@ class MultiConfig:
     birth_score_max: float = param(3.0, "Proposals whose dead-reckoning score per degree of freedom exceeds "
                                    "this are not solved (one mover scores about 1; a mixed one tens).",
                                    unit="1", gt=0)
+    birth_grow_rounds: int = param(4, "Rounds in which a birth candidate joins the joint association and is "
+                                   "solved on the detections it wins, at every receiver, before the "
+                                   "candidates are compared (MultiTracker.grow).", unit="count", ge=1)
     birth_tracklets: int = param(5, "Longest tracklets per receiver combined into birth proposals.",
                                  unit="count", ge=1)
     max_births: int = param(8, "Most movers born in one run.", unit="count", ge=1)
@@ -370,8 +376,9 @@ class MultiTracker:
         self.owner = self.associate()
 
     # -------------------------------------------------------------- birth
-    def propose_births(self):
-        """Combinations of one tracklet per receiver among the unexplained detections, best first."""
+    def propose_births(self, horizon_s: float | None = None):
+        """Combinations of one tracklet per receiver among the unexplained detections whose
+        tracklets overlap for ``horizon_s`` (default ``birth_horizon_s``) or more."""
         d, m = self.det, self.multi
         free = np.flatnonzero(self.owner < 0)
         per_rx = []
@@ -389,7 +396,7 @@ class MultiTracker:
                 continue
             a = max(c.t_first_s for c in chosen)
             b = min(c.t_last_s for c in chosen)
-            if b - a < m.birth_horizon_s:
+            if b - a < (m.birth_horizon_s if horizon_s is None else horizon_s):
                 continue
             key = tuple(sorted((c.receiver, int(c.rows[0])) for c in chosen))
             if key in self.tried:
@@ -429,13 +436,30 @@ class MultiTracker:
     def birth(self) -> bool:
         """Bear the best proposal that passes (module doc, 3); False when none is left.
 
-        Every proposal is scored by dead reckoning (cheap); the best ones, in
-        order, are solved over their whole span by the single-target batch
-        tracker at each height hypothesis, and the first whose final cost
-        passes its chi-square test is born.
+        Proposals whose tracklets overlap for ``birth_horizon_s`` first; when
+        none of them is born, those overlapping for ``birth_short_horizon_s``
+        (a mover's tracklets break where its Doppler crosses the blind band or
+        another mover's curve, at each receiver elsewhere: issue 10,
+        walker-car seed 100, the drone's tracklets at four receivers never
+        overlapped 5 s, and the drone was never born).  A short proposal is
+        more often a mirror or a mixture, which its growth over every
+        receiver exposes (:meth:`grow`).
+        """
+        return any(self.birth_at(h) for h in (self.multi.birth_horizon_s, self.multi.birth_short_horizon_s)
+                   if h <= self.multi.birth_horizon_s)
+
+    def birth_at(self, horizon_s: float) -> bool:
+        """:meth:`birth` from the proposals overlapping for ``horizon_s`` or more.
+
+        Every proposal is scored by dead reckoning (cheap); the best ones of
+        each size are solved over their overlap by the single-target batch
+        tracker at each height hypothesis, confirmed (its chi-square test, few
+        outliers) and grown over every receiver (:meth:`grow`).  The grown
+        candidate confirmed at the most receivers is born, ties to the lowest
+        cost per degree of freedom.
         """
         scored = []
-        for key, chosen, a in self.propose_births():
+        for key, chosen, a in self.propose_births(horizon_s):
             if key not in self.scores:
                 self.scores[key] = self.birth_score(chosen, a)
             if self.scores[key] <= self.multi.birth_score_max:
@@ -443,16 +467,14 @@ class MultiTracker:
         best = None
         alts = self.altitudes()
         cfg = replace(self.config, init_keep=self.multi.birth_init_keep, init_margin_m=self.multi.birth_margin_m)
-        # more receivers first: a proposal that mixes movers can pass its test on
-        # three receivers (2-D: one redundant Doppler per instant), much less on four
+        # the best-scored proposals of each size: a proposal over more receivers is checked by
+        # more redundant Dopplers, but what decides is the support after growing (below)
         sizes = sorted({len(c) for _, _, c, _ in scored}, reverse=True)
-        group = [x for x in scored if sizes and len(x[2]) == sizes[0]]
-        rest = [x for x in scored if not sizes or len(x[2]) != sizes[0]]
-        ordered = sorted(group, key=lambda s: s[0])[:self.multi.birth_solves]
-        ordered += sorted(rest, key=lambda s: s[0])[:self.multi.birth_solves]
+        ordered = []
+        for size in sizes:
+            same = sorted((x for x in scored if len(x[2]) == size), key=lambda s: s[0])
+            ordered += same[:self.multi.birth_solves]
         for score, key, chosen, a in ordered:
-            if best is not None and len(chosen) < len(best[2]):
-                break
             self.tried.add(key)
             rows = self.birth_rows(chosen, a)
             try:
@@ -460,33 +482,139 @@ class MultiTracker:
             except DtrackError:
                 continue
             # confirmation: the single-target tracker stands behind it (its chi-square
-            # test, few Dopplers rejected as outliers); among the confirmed, the
-            # lowest cost per degree of freedom (a mixed proposal may pass its test,
-            # but one mover explains its own echoes better)
+            # test, few Dopplers rejected as outliers)
             n = res.n_measurements + res.rejected
             if not (res.test.passed and res.rejected <= self.config.max_rejected_fraction * n):
                 continue
             mover = Mover(-1, alts[0], np.sort(rows), res.problem.grid.t_s.copy(), res.solution.x,
                           res.solution.cost, test=res.test)
             # the other height hypothesis from this solution (ground movers)
-            for alt in alts[1:]:
-                other = self.solve(replace(mover, altitude_m=alt), rows)
-                if other is not None and other.cost < mover.cost:
-                    mover = other
-            per_dof = mover.test.statistic / max(mover.test.dof, 1)
-            if best is None or per_dof < best[0]:
-                best = (per_dof, mover, chosen, score)
+            mover = self.best_height(mover, rows, alts)
+            # grown at that height; on three receivers a ground mover may fit at the site's
+            # altitude and then fail on all of them: grown at the other height then
+            grown = None
+            for alt in [mover.altitude_m] + [h for h in alts if h != mover.altitude_m]:
+                start = mover if alt == mover.altitude_m else self.solve(replace(mover, altitude_m=alt), rows)
+                grown = self.grow(start) if start is not None else None
+                if grown is not None:
+                    break
+            if grown is None:
+                continue
+            mover, support = grown
+            gain = self.birth_gain(mover)
+            if best is None or gain > best[0]:
+                best = (gain, mover, chosen, score, support)
         if best is None:
             return False
-        per_dof, mover, chosen, score = best
+        gain, mover, chosen, score, support = best
+        per_dof = mover.test.statistic / max(mover.test.dof, 1)
         mover.target = self.next_id
         alt = mover.altitude_m
         self.next_id += 1
         self.births.append({"target": mover.target, "receivers": [c.receiver for c in chosen],
+                            "confirmed_at": support, "log_likelihood_gain": float(gain),
                             "t_first_s": float(mover.t_s[0]), "t_last_s": float(mover.t_s[-1]),
                             "score_per_dof": float(score), "cost_per_dof": float(per_dof), "altitude_m": alt})
         self.movers.append(mover)
         return True
+
+    def best_height(self, mover: Mover, rows, alts) -> Mover:
+        """``mover`` solved on ``rows`` at each height hypothesis ``alts`` from its states; the cheapest."""
+        for alt in alts:
+            if alt == mover.altitude_m:
+                continue
+            other = self.solve(replace(mover, altitude_m=alt), rows)
+            if other is not None and other.cost < mover.cost:
+                mover = other
+        return mover
+
+    def support(self, rows, t_first_s: float, t_last_s: float) -> list[str]:
+        """The receivers at which ``rows`` hold a detection at ``end_occupancy`` of the
+        instants of ``[t_first_s, t_last_s]`` or more: where a mover is confirmed."""
+        n = max(int(round((t_last_s - t_first_s) / self.step_s)) + 1, 1)
+        out = []
+        for rid in self.site.receiver_ids:
+            sel = rows[self.det.receiver[rows] == rid]
+            hits = len(np.unique(np.round(self.det.t_s[sel] / self.step_s)))
+            if hits >= self.multi.end_occupancy * n:
+                out.append(rid)
+        return out
+
+    def birth_gain(self, mover: Mover) -> float:
+        r"""How much a birth candidate raises the association's log-likelihood (cost units).
+
+        Against "no such mover", each scan (receiver and instant) of the
+        candidate's span that holds one of its detections gains
+        ``log(P_D N(r; s) / lambda_c)``, each one without loses
+        ``-log(1 - P_D)`` (it was missed there):
+
+        .. math::
+
+            G = -\sum_{j} c_j + N_{scans} \log(1 - P_D),
+
+        with ``c_j`` the pairing cost of :func:`~dtrack.backend.association.pairing_cost`
+        at the detection's residual (the E-step's own terms) and ``N_scans``
+        the candidate's instants times the receivers.  A candidate of one
+        mover is detected at about ``P_D`` of its scans at every receiver; one
+        that mixes movers fits some receivers' echoes worse and misses more
+        (issue 10, walker-car seed 100: drone and walker echoes, two
+        receivers each, explained by one trajectory at four receivers within
+        the noise, with fewer detections than the drone's own candidate).
+        The birth is the candidate with the largest gain: the greedy MAP step.
+        """
+        rows = mover.rows
+        pred = predict_dopplers(self.site, mover, self.det.t_s[rows], self.rx_index[rows], self.config.window_s)
+        m = self.multi
+        c = pairing_cost(self.det.doppler_hz[rows] - pred, self.config.noise_hz, m.detection_probability,
+                         self.clutter_density())
+        n_scans = (int(round((mover.t_s[-1] - mover.t_s[0]) / self.step_s)) + 1) * len(self.site.receivers)
+        return float(-c.sum() + n_scans * np.log1p(-m.detection_probability))
+
+    def grow(self, mover: Mover) -> tuple[Mover, list[str]] | None:
+        """A birth candidate's own detections at every receiver, and the receivers that confirm it.
+
+        The candidate was solved on one tracklet per receiver, and three
+        receivers' Dopplers of different movers are explained by some
+        trajectory over seconds (2-D: one redundant Doppler per instant; the
+        docs' table *What the data can and cannot decide*).  Its trajectory
+        also predicts the Doppler at the receivers whose tracklet it did not
+        take, and at those a candidate of one mover finds that mover's echoes
+        where a mixed one finds none (issue 10, walker-car seed 100: the
+        drone's echoes at two receivers and the walker's at two more, born
+        together on three of the four receivers, held both movers in one
+        track to the end).  So the candidate joins the joint association
+        (:meth:`associate`, with every mover already followed: it competes for
+        the echoes), is solved on the detections it wins, trimmed at its ends
+        (:meth:`trim`), for at most ``birth_grow_rounds`` rounds; it is then
+        confirmed at the receivers :meth:`support` names.
+
+        Returns
+        -------
+        (mover, receivers) or None
+            None: too little left, or the grown candidate fails its chi-square test.
+        """
+        for _ in range(self.multi.birth_grow_rounds):
+            self.movers.append(mover)
+            try:
+                owner = self.associate()
+            finally:
+                self.movers.pop()
+            # within its span only: beyond it the candidate coasts, its gate widens, and the
+            # echoes of a mover not yet born are taken (walker-car seed 101: the drone's
+            # candidate, pure on three receivers, took 250 of the walker's echoes)
+            t = self.det.t_s
+            rows = np.flatnonzero((owner == len(self.movers)) & (t >= mover.t_s[0] - 1e-9)
+                                  & (t <= mover.t_s[-1] + 1e-9))
+            rows = self.split_at_gaps(self.trim(rows))
+            if np.array_equal(np.sort(rows), mover.rows):
+                break
+            new = self.solve(mover, rows)
+            if new is None or new.t_s[-1] - new.t_s[0] < self.multi.min_track_s:
+                return None
+            mover = new
+        if not mover.test.passed:
+            return None
+        return mover, self.support(mover.rows, mover.t_s[0], mover.t_s[-1])
 
     def global_resolve(self):
         """Each mover's detections solved afresh by the single-target batch tracker (global
