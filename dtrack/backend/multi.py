@@ -26,13 +26,13 @@ one mover or by clutter.
    trimmed to where it is detected (deletion).
 3. **Birth**: per-receiver Doppler tracklets of the detections no mover
    explains (:func:`~dtrack.backend.association.doppler_tracklets`), one per
-   receiver; each combination is tested by the global initialiser
-   (:func:`dtrack.backend.initialiser.initialise`) on its first
-   ``birth_horizon_s``; the combination whose best minimum passes the
-   chi-square test with the lowest cost per degree of freedom is born
-   (confirmation), solved over its tracklets' whole span by the single-target
-   batch tracker (:func:`dtrack.backend.tracker.run_batch`), and the loop
-   returns to 1.  Ids are given at birth and never reused.
+   receiver; the best-scored combinations are solved by the single-target
+   batch tracker (:func:`dtrack.backend.tracker.run_batch`: global
+   initialiser) on their overlap and confirmed by its chi-square test; each
+   confirmed candidate is grown over every receiver in the joint association
+   (:meth:`MultiTracker.grow`), and the one with the largest gain of the
+   association's log-likelihood is born (:meth:`MultiTracker.birth_gain`);
+   the loop returns to 1.  Ids are given at birth and never reused.
 4. **Height** (2-D sites): each mover is solved at the site's
    ``target_altitude_m`` and at ``ground_height_m``; the cost difference is
    a log-likelihood ratio, and the mover is tracked at the better one.  The
