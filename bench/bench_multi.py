@@ -61,7 +61,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from dtrack.backend.config import BackendConfig  # noqa: E402
-from dtrack.backend.multi import track_detections  # noqa: E402
+from dtrack.backend.multi import MultiConfig, track_detections  # noqa: E402
 from dtrack.backend.tracker import track_measurements  # noqa: E402
 from dtrack.errors import DtrackError  # noqa: E402
 from dtrack.evaluate.metrics import error_quantile_m, position_errors_m  # noqa: E402
@@ -71,12 +71,12 @@ from dtrack.types import Truth  # noqa: E402
 
 
 def run_one(args):
-    scene, seed, duration_s, layout, single, iq = args
+    scene, seed, duration_s, layout, single, iq, multi = args
     from threadpoolctl import threadpool_limits
     with threadpool_limits(limits=1):
         if iq is not None:
             return _run_iq(scene, seed, duration_s, layout, single, **iq)
-        return _run(scene, seed, duration_s, layout, single)
+        return _run(scene, seed, duration_s, layout, single, multi)
 
 
 def iq_sources(site, detections, movers, window_s: float) -> np.ndarray:
@@ -160,7 +160,7 @@ def _run_iq(scene, seed, duration_s, layout, single, sample_rate_hz, work_dir, k
     return row
 
 
-def _run(scene, seed, duration_s, layout, single):
+def _run(scene, seed, duration_s, layout, single, multi=None):
     site, movers, rng = make_scene(scene, seed, layout=layout, duration_s=duration_s)
     sim = DetectionSimConfig()
     det, src = simulate_detections(site, movers, rng, duration_s, sim)
@@ -169,7 +169,7 @@ def _run(scene, seed, duration_s, layout, single):
     row = {"scene": scene, "seed": seed, "movers": [m.kind for m in movers], "detections": int(len(det))}
     t0 = time.perf_counter()
     try:
-        res = track_detections(site, det, config)
+        res = track_detections(site, det, config, MultiConfig(**(multi or {})))
     except DtrackError as exc:
         row.update({"error": str(exc), "elapsed_s": time.perf_counter() - t0})
         return row
@@ -277,6 +277,8 @@ def main(argv=None):
                    help="--level iq: the back end's noise_hz (default: as dtrack track for a capture, capture_noise_hz)")
     p.add_argument("--noise-model", default=None,
                    help="--level iq: the back end's noise_model (default: capture_noise_model)")
+    p.add_argument("--birth-growth", action="store_true",
+                   help="Doppler level: MultiConfig(birth_growth=True), births grown over every receiver")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--summarise", action="store_true", help="only summarise OUT/runs.json (a partial run too)")
     a = p.parse_args(argv)
@@ -290,7 +292,9 @@ def main(argv=None):
           if a.level == "iq" else None)
     seeds = ([int(x) for x in a.seed_list.split(",")] if a.seed_list
              else range(a.first_seed, a.first_seed + a.seeds))
-    jobs = [(sc, s, a.duration_s, a.layout, not a.no_single, iq) for s in seeds for sc in a.scenes.split(",")]
+    multi = {"birth_growth": True} if a.birth_growth else None
+    jobs = [(sc, s, a.duration_s, a.layout, not a.no_single, iq, multi)
+            for s in seeds for sc in a.scenes.split(",")]
     a.out.mkdir(parents=True, exist_ok=True)
     rows = []
     with ProcessPoolExecutor(a.workers) as ex:

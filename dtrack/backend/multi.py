@@ -28,11 +28,13 @@ one mover or by clutter.
    explains (:func:`~dtrack.backend.association.doppler_tracklets`), one per
    receiver; the best-scored combinations are solved by the single-target
    batch tracker (:func:`dtrack.backend.tracker.run_batch`: global
-   initialiser) on their overlap and confirmed by its chi-square test; each
-   confirmed candidate is grown over every receiver in the joint association
-   (:meth:`MultiTracker.grow`), and the one with the largest gain of the
-   association's log-likelihood is born (:meth:`MultiTracker.birth_gain`);
-   the loop returns to 1.  Ids are given at birth and never reused.
+   initialiser) on their overlap and confirmed by its chi-square test; of
+   those over the most receivers, the lowest cost per degree of freedom is
+   born (with ``birth_growth``: each confirmed candidate is grown over every
+   receiver in the joint association, :meth:`MultiTracker.grow`, and the one
+   with the largest gain of the association's log-likelihood is born,
+   :meth:`MultiTracker.birth_gain`); the loop returns to 1.  Ids are given
+   at birth and never reused.
 4. **Height** (2-D sites): each mover is solved at the site's
    ``target_altitude_m`` and at ``ground_height_m``; the cost difference is
    a log-likelihood ratio, and the mover is tracked at the better one.  The
@@ -108,6 +110,10 @@ class MultiConfig:
     birth_score_max: float = param(3.0, "Proposals whose dead-reckoning score per degree of freedom exceeds "
                                    "this are not solved (one mover scores about 1; a mixed one tens).",
                                    unit="1", gt=0)
+    birth_growth: bool = param(False, "Grow each birth candidate over every receiver in the joint association "
+                               "and bear the one with the largest log-likelihood gain, trying shorter "
+                               "proposals when none is born (MultiTracker.grow, birth_gain; docs/backend.md, "
+                               "session multi10: not the default, its bench is mixed).")
     birth_grow_rounds: int = param(4, "Rounds in which a birth candidate joins the joint association and is "
                                    "solved on the detections it wins, at every receiver, before the "
                                    "candidates are compared (MultiTracker.grow).", unit="count", ge=1)
@@ -445,6 +451,8 @@ class MultiTracker:
         more often a mirror or a mixture, which its growth over every
         receiver exposes (:meth:`grow`).
         """
+        if not self.multi.birth_growth:
+            return self.birth_at(self.multi.birth_horizon_s)
         return any(self.birth_at(h) for h in (self.multi.birth_horizon_s, self.multi.birth_short_horizon_s)
                    if h <= self.multi.birth_horizon_s)
 
@@ -454,10 +462,13 @@ class MultiTracker:
         Every proposal is scored by dead reckoning (cheap); the best ones of
         each size are solved over their overlap by the single-target batch
         tracker at each height hypothesis, confirmed (its chi-square test, few
-        outliers) and grown over every receiver (:meth:`grow`).  The grown
-        candidate confirmed at the most receivers is born, ties to the lowest
-        cost per degree of freedom.
+        outliers) and grown over every receiver (:meth:`grow`); the grown
+        candidate with the largest :meth:`birth_gain` is born.  Without
+        ``birth_growth``: the proposals over the most receivers first, none
+        grown, the lowest cost per degree of freedom.
         """
+        if not self.multi.birth_growth:
+            return self.birth_by_cost(horizon_s)
         scored = []
         for key, chosen, a in self.propose_births(horizon_s):
             if key not in self.scores:
@@ -515,6 +526,57 @@ class MultiTracker:
                             "confirmed_at": support, "log_likelihood_gain": float(gain),
                             "t_first_s": float(mover.t_s[0]), "t_last_s": float(mover.t_s[-1]),
                             "score_per_dof": float(score), "cost_per_dof": float(per_dof), "altitude_m": alt})
+        self.movers.append(mover)
+        return True
+
+    def birth_by_cost(self, horizon_s: float) -> bool:
+        """:meth:`birth_at` without growth: of the best-scored proposals over the most
+        receivers (then of the others), the confirmed one with the lowest cost per degree of
+        freedom (a mixed proposal may pass its test, but one mover explains its own echoes
+        better)."""
+        scored = []
+        for key, chosen, a in self.propose_births(horizon_s):
+            if key not in self.scores:
+                self.scores[key] = self.birth_score(chosen, a)
+            if self.scores[key] <= self.multi.birth_score_max:
+                scored.append((self.scores[key], key, chosen, a))
+        best = None
+        alts = self.altitudes()
+        cfg = replace(self.config, init_keep=self.multi.birth_init_keep, init_margin_m=self.multi.birth_margin_m)
+        # more receivers first: a proposal that mixes movers can pass its test on
+        # three receivers (2-D: one redundant Doppler per instant), much less on four
+        sizes = sorted({len(c) for _, _, c, _ in scored}, reverse=True)
+        group = [x for x in scored if sizes and len(x[2]) == sizes[0]]
+        rest = [x for x in scored if not sizes or len(x[2]) != sizes[0]]
+        ordered = sorted(group, key=lambda s: s[0])[:self.multi.birth_solves]
+        ordered += sorted(rest, key=lambda s: s[0])[:self.multi.birth_solves]
+        for score, key, chosen, a in ordered:
+            if best is not None and len(chosen) < len(best[2]):
+                break
+            self.tried.add(key)
+            rows = self.birth_rows(chosen, a)
+            try:
+                res = run_batch(_site_at(self.site, alts[0]), self.measurements(rows), cfg, step_s=self.step_s)
+            except DtrackError:
+                continue
+            n = res.n_measurements + res.rejected
+            if not (res.test.passed and res.rejected <= self.config.max_rejected_fraction * n):
+                continue
+            mover = Mover(-1, alts[0], np.sort(rows), res.problem.grid.t_s.copy(), res.solution.x,
+                          res.solution.cost, test=res.test)
+            mover = self.best_height(mover, rows, alts)
+            per_dof = mover.test.statistic / max(mover.test.dof, 1)
+            if best is None or per_dof < best[0]:
+                best = (per_dof, mover, chosen, score)
+        if best is None:
+            return False
+        per_dof, mover, chosen, score = best
+        mover.target = self.next_id
+        self.next_id += 1
+        self.births.append({"target": mover.target, "receivers": [c.receiver for c in chosen],
+                            "t_first_s": float(mover.t_s[0]), "t_last_s": float(mover.t_s[-1]),
+                            "score_per_dof": float(score), "cost_per_dof": float(per_dof),
+                            "altitude_m": mover.altitude_m})
         self.movers.append(mover)
         return True
 
