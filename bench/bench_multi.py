@@ -277,8 +277,8 @@ def main(argv=None):
                    help="--level iq: the back end's noise_hz (default: as dtrack track for a capture, capture_noise_hz)")
     p.add_argument("--noise-model", default=None,
                    help="--level iq: the back end's noise_model (default: capture_noise_model)")
-    p.add_argument("--birth-growth", action="store_true",
-                   help="Doppler level: MultiConfig(birth_growth=True), births grown over every receiver")
+    p.add_argument("--no-birth-growth", action="store_true",
+                   help="Doppler level: MultiConfig(birth_growth=False), the births before session multi10")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--summarise", action="store_true", help="only summarise OUT/runs.json (a partial run too)")
     a = p.parse_args(argv)
@@ -292,7 +292,7 @@ def main(argv=None):
           if a.level == "iq" else None)
     seeds = ([int(x) for x in a.seed_list.split(",")] if a.seed_list
              else range(a.first_seed, a.first_seed + a.seeds))
-    multi = {"birth_growth": True} if a.birth_growth else None
+    multi = {"birth_growth": False} if a.no_birth_growth else None
     jobs = [(sc, s, a.duration_s, a.layout, not a.no_single, iq, multi)
             for s in seeds for sc in a.scenes.split(",")]
     a.out.mkdir(parents=True, exist_ok=True)

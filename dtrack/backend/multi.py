@@ -29,11 +29,11 @@ one mover or by clutter.
    receiver; the best-scored combinations are solved by the single-target
    batch tracker (:func:`dtrack.backend.tracker.run_batch`: global
    initialiser) on their overlap and confirmed by its chi-square test; of
-   those over the most receivers, the lowest cost per degree of freedom is
-   born (with ``birth_growth``: each confirmed candidate is grown over every
-   receiver in the joint association, :meth:`MultiTracker.grow`, and the one
-   with the largest gain of the association's log-likelihood is born,
-   :meth:`MultiTracker.birth_gain`); the loop returns to 1.  Ids are given
+   each confirmed candidate is grown over every receiver in the joint
+   association (:meth:`MultiTracker.grow`) and the one with the largest gain
+   of the association's log-likelihood is born (:meth:`MultiTracker.birth_gain`;
+   ``birth_growth`` false: of those over the most receivers, the lowest cost
+   per degree of freedom); the loop returns to 1.  Ids are given
    at birth and never reused.
 4. **Height** (2-D sites): each mover is solved at the site's
    ``target_altitude_m`` and at ``ground_height_m``; the cost difference is
@@ -110,10 +110,10 @@ class MultiConfig:
     birth_score_max: float = param(3.0, "Proposals whose dead-reckoning score per degree of freedom exceeds "
                                    "this are not solved (one mover scores about 1; a mixed one tens).",
                                    unit="1", gt=0)
-    birth_growth: bool = param(False, "Grow each birth candidate over every receiver in the joint association "
+    birth_growth: bool = param(True, "Grow each birth candidate over every receiver in the joint association "
                                "and bear the one with the largest log-likelihood gain, trying shorter "
-                               "proposals when none is born (MultiTracker.grow, birth_gain; docs/backend.md, "
-                               "session multi10: not the default, its bench is mixed).")
+                               "proposals when none is born (MultiTracker.grow, birth_gain); false: the "
+                               "proposal over the most receivers with the lowest cost per degree of freedom.")
     birth_grow_rounds: int = param(4, "Rounds in which a birth candidate joins the joint association and is "
                                    "solved on the detections it wins, at every receiver, before the "
                                    "candidates are compared (MultiTracker.grow).", unit="count", ge=1)
