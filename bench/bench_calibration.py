@@ -15,6 +15,13 @@ clock   Per case: every receiver but the first (the reference, contract 1.1)
         run), the offsets reported observable and the share within 10 ms,
         those reported unobservable, and the honesty of the offsets' sigmas
         (share of |error| / sigma under 3, over every estimated offset).
+        Row ``bound``: the pooled p90 of the track's Cramer-Rao bound on the
+        tracker's model (the baseline's calibration) with the offsets known
+        and free (:func:`dtrack.backend.clock.offsets_bound`), and their
+        ratio: what any estimator pays for unknown clocks on these cases.
+        The tracks' mean NEES per run (baseline and offsets estimated):
+        the median, and the runs above 4 per dimension (sigmas more than
+        twice too small).
 grid    Per case: each receiver's windows shifted by U(0, hop) (the first
         receiver's by 0), against the same flight on one common grid: pooled
         p90 of each and their ratio, the median and worst per-case ratio, and
@@ -37,9 +44,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from dtrack.backend.clock import offsets_bound  # noqa: E402
 from dtrack.backend.config import BackendConfig  # noqa: E402
 from dtrack.backend.tracker import track_measurements  # noqa: E402
-from dtrack.evaluate.metrics import error_quantile_m, position_errors_m  # noqa: E402
+from dtrack.evaluate.metrics import bound_error_quantile_m, error_quantile_m, nees, position_errors_m  # noqa: E402
 from dtrack.sim import DopplerSimConfig, Scenario, simulate_dopplers  # noqa: E402
 from dtrack.sim.doppler import truth_of  # noqa: E402
 
@@ -94,6 +102,8 @@ def clock_section(todo, args, figures):
     shifted = []  # (error, sigma) of every offset estimated from shifted stamps, s
     trusted = []  # per run with shifted stamps: trustworthy, and p90 over twice the true clocks' + 0.1 m
     times = {k: [] for k in rows}
+    bounds = {"known": [], "free": []}  # per case: position bound covariances, m^2
+    mean_nees = {"baseline": [], "offsets_estimated": []}  # per run: (mean NEES, dimension)
     for flight, site, seed, dur in todo:
         s, meas, truth = simulate(flight, site, seed, args.noise_hz)
         n_rx = len(s.receivers)
@@ -113,6 +123,14 @@ def clock_section(todo, args, figures):
             out, el = track(s, m, truth, cfg)
             times[key].append(el)
             rows[key].append(out[1] if out else None)
+            if out is not None and key in mean_nees:
+                mean_nees[key].append((float(np.mean(nees(out[0].track, truth))), out[0].track.dim))
+            if out is not None and key == "baseline" and "bound" in args.rows:
+                known, free, _ = offsets_bound(s, meas, truth, out[0].problem, out[0].calibration)
+                bounds["known"].append(known)
+                bounds["free"].append(free)
+                detail.append(f"bound p90 known {bound_error_quantile_m(known, 0.9):.3f} m, free "
+                              f"{bound_error_quantile_m(free, 0.9):.3f} m")
             if out is None or key == "baseline":
                 continue
             truth_off = offsets if key == "offsets_estimated" else np.zeros(n_rx)
@@ -154,10 +172,18 @@ def clock_section(todo, args, figures):
             del rows[k]
     p90 = {k: error_quantile_m(np.concatenate([rows[k][i] for i in ok]), 0.9) for k in rows}
     p90.setdefault("true_estimated", float("nan"))
+    p90.setdefault("offsets_estimated", float("nan"))
+    bound_p90 = {k: bound_error_quantile_m(np.concatenate(v), 0.9) if v else float("nan")
+                 for k, v in bounds.items()}
     within = float(np.mean([w[0] <= WITHIN_S for w in worst])) if worst else float("nan")
     z = np.abs(np.array(offset_err)) / np.array(offset_sigma)
     worst.sort(reverse=True)
-    fig = {"runs": len(todo), "tracked": len(ok), "p90_m": p90,
+    nees_fig = {k: {"median": float(np.median([m / d for m, d in v])) if v else None,
+                    "runs_above_4_per_dim": int(sum(m > 4 * d for m, d in v)), "runs": len(v)}
+                for k, v in mean_nees.items()}
+    fig = {"runs": len(todo), "tracked": len(ok), "p90_m": p90, "bound_p90_m": bound_p90,
+           "bound_ratio_free_vs_known": bound_p90["free"] / bound_p90["known"],
+           "mean_nees_per_dim": nees_fig,
            "ratio_offsets_vs_true": p90["offsets_estimated"] / p90["baseline"],
            "ratio_true_estimated_vs_true": p90["true_estimated"] / p90["baseline"],
            "observable_offsets": observable, "unobservable_offsets": unobservable,
@@ -191,6 +217,11 @@ def clock_section(todo, args, figures):
     print(f"[clock] offsets estimated: {fig['offsets_estimated_trusted']} of {len(tw)} runs trusted; "
           f"{fig['offsets_estimated_wrong']} wrong (p90 > 2x true clocks' + 0.1 m), "
           f"{fig['offsets_estimated_trusted_but_wrong']} of them trusted")
+    print(f"[clock] bound p90 (the tracker's model at the truth): offsets known {bound_p90['known']:.3f} m, "
+          f"free {bound_p90['free']:.3f} m (ratio {fig['bound_ratio_free_vs_known']:.3f})")
+    print("[clock] mean NEES per run / dimension: " + "; ".join(
+        f"{k} median {v['median']}, above 4 in {v['runs_above_4_per_dim']} of {v['runs']} runs"
+        for k, v in nees_fig.items()))
     print(f"[clock] median batch CPU time: " + ", ".join(f"{k} {v:.2f} s" for k, v in fig["median_time_s"].items()))
 
 
@@ -243,8 +274,9 @@ def main(argv=None):
     p.add_argument("--limit", type=int, default=0, help="at most this many cases (0: all)")
     p.add_argument("--unknown-noise", action="store_true",
                    help="the tracker is not told the noise (it estimates it); --noise-hz is the simulator's")
-    p.add_argument("--rows", default="baseline,offsets_estimated,true_estimated",
-                   help="clock section: which rows to run (baseline and offsets_estimated at least)")
+    p.add_argument("--rows", default="baseline,offsets_estimated,true_estimated,bound",
+                   help="clock section: which rows to run (baseline at least; bound: the Cramer-Rao "
+                        "bounds with the offsets known and free)")
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     t0 = time.perf_counter()

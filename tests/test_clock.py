@@ -10,12 +10,13 @@ import numpy as np
 import pytest
 
 from dtrack.backend.batch import levenberg_marquardt, marginal_covariances
-from dtrack.backend.clock import ClockEstimate, recheck_offsets
+from dtrack.backend.clock import (PROFILE_CHECK_FLOOR, ClockEstimate, check_profile, offsets_bound,
+                                  profile_check_scale, recheck_offsets)
 from dtrack.backend.config import BackendConfig
 from dtrack.backend.graph import build_problem
 from dtrack.backend.models import infer_step_s
 from dtrack.backend.tracker import track_measurements
-from dtrack.evaluate.metrics import error_quantile_m, position_errors_m
+from dtrack.evaluate.metrics import bound_error_quantile_m, error_quantile_m, position_errors_m
 from dtrack.sim import DopplerSimConfig, Scenario, simulate_dopplers
 from dtrack.sim.doppler import truth_of
 from dtrack.types import DopplerMeasurements
@@ -190,3 +191,59 @@ def test_clock_estimation_is_declared_and_off_by_default():
     assert 3 * cfg.clock_max_sigma_s == pytest.approx(0.010)  # reported: within 10 ms at 3 sigma
     with pytest.raises(Exception, match="clock_prior_std_s"):
         BackendConfig(clock_prior_std_s=0.0)
+
+
+def test_profile_check_keeps_a_quadratic_profile_and_widens_a_flat_one():
+    """Two correlated offsets whose profile is exactly the quadratic of their
+    information: read along each covariance column it rises by k^2 / 2, so the
+    information is kept.  A profile that turns flat beyond one sigma of offset 0
+    (a second basin as low as the quadratic's 0.8 at 1.3 sigma) widens that
+    offset's sigma to the secant's and keeps the correlation; a lower point is
+    handed back."""
+    J = np.array([[400.0, -300.0], [-300.0, 900.0]])  # s^-2
+    quad = lambda d: (0.5 * d @ J @ d, None)  # noqa: E731
+    info, lowest, scales = check_profile(J, quad)
+    np.testing.assert_allclose(info, J, rtol=1e-12)
+    np.testing.assert_allclose(scales, 1.0)
+    assert lowest is None
+    cov = np.linalg.inv(J)
+    s0 = np.sqrt(cov[0, 0])
+
+    def flat(d):  # along offset 0 the profile stops rising beyond 1.3 sigma of it
+        u = d[0] / s0
+        rise = 0.5 * d @ J @ d
+        return (min(rise, 0.5 * 1.3 ** 2) if abs(u) > 1.0 else rise), None
+
+    info2, lowest, scales = check_profile(J, flat, k_sigmas=(1.5, 3.0))
+    assert lowest is None
+    # the point 3 sigma out rises only 0.845: the sigma whose quadratic rises that much there
+    assert scales[0] == pytest.approx(3.0 / np.sqrt(2 * 0.5 * 1.3 ** 2), rel=1e-9)
+    cov2 = np.linalg.inv(info2)
+    assert np.sqrt(cov2[0, 0]) == pytest.approx(scales[0] * s0, rel=1e-9)
+    corr = lambda c: c[0, 1] / np.sqrt(c[0, 0] * c[1, 1])  # noqa: E731
+    assert corr(cov2) == pytest.approx(corr(cov), rel=1e-9)
+    # a basin lower than the minimum two sigmas out: widened to the floor, and handed back
+    lower = lambda d: ((-1.0 if 2.5 < d[1] / np.sqrt(cov[1, 1]) < 3.5 else 0.5 * d @ J @ d), "there")  # noqa: E731
+    _, lowest, scales = check_profile(J, lower)
+    assert lowest is not None and lowest[1] == "there"
+    assert scales[1] == pytest.approx(3.0 / np.sqrt(2 * PROFILE_CHECK_FLOOR))
+    assert profile_check_scale([2.0, 8.0], [2.0, 4.0]) == 1.0  # a faster rise never narrows
+
+
+def test_offsets_bound_matches_the_tracked_sigmas_and_costs_the_track():
+    """The Cramer-Rao bound with the offsets free, at the truth, against the
+    tracker's profile sigmas at its estimate (two computations: Fisher information
+    at the true states, the exact Hessian of the profile at the solution): within
+    a factor 2 on a 0.05 Hz four-receiver flight; and the bound with the offsets
+    free is above the one with them known at every instant."""
+    site, flight, meas = _case("U", "four-receivers", 3, noise_hz=0.05)
+    meas = _first(meas, 14.0)
+    cfg = BackendConfig(mode="batch", estimate_clock_offsets=True, clock_search_s=0.5)
+    result = track_measurements(site, meas, cfg)
+    truth = truth_of(flight, 0.05, planar=False)
+    known, free, clock_m2 = offsets_bound(site, meas, truth, result.problem, result.calibration)
+    assert np.all(np.trace(free, axis1=1, axis2=2) >= np.trace(known, axis1=1, axis2=2) * (1 - 1e-9))
+    assert bound_error_quantile_m(free, 0.9) > bound_error_quantile_m(known, 0.9)
+    bound_sigma = np.sqrt(np.diag(clock_m2))
+    tracked = np.array([result.clock.sigmas_s[r] for r in ("rx2", "rx3", "rx4")])
+    assert np.all(tracked > 0.5 * bound_sigma) and np.all(tracked < 2.0 * bound_sigma), (tracked, bound_sigma)

@@ -70,11 +70,12 @@ import numpy as np
 
 from dtrack.backend.batch import (BatchResult, Solution, levenberg_marquardt, marginal_covariances,
                                   profile_information)
+from dtrack.backend.bound import true_states
 from dtrack.backend.calibration import apply as apply_calibration
 from dtrack.backend.graph import Problem, build_problem
 from dtrack.backend.models import StateGrid, layout_windows, predict_doppler
 from dtrack.io.site import Site
-from dtrack.types import DopplerMeasurements
+from dtrack.types import DopplerMeasurements, Truth
 
 #: Rounds of scan and re-solve at most (each round usually settles one receiver).
 SCAN_ROUNDS = 6
@@ -385,15 +386,172 @@ def joint_solve(problem: Problem, x):
 def solve_batch_bounded(problem: Problem, x) -> BatchResult:
     """:func:`dtrack.backend.batch.solve_batch` with free offsets, the solve being
     :func:`joint_solve` (offsets kept within the scanned range): the final solve
-    and covariances of :func:`dtrack.backend.tracker.reject_outliers`."""
+    and covariances of :func:`dtrack.backend.tracker.reject_outliers`.
+
+    The offsets' information is the profile's curvature
+    (:func:`dtrack.backend.batch.profile_information`), checked against the
+    profile itself a few sigmas out (:func:`checked_profile_information`);
+    where the check finds a lower profile the joint solve starts again
+    from there (once), and the information is measured again.
+    """
     cfg = problem.config
     t0 = time.perf_counter()
     pr, xs = joint_solve(problem, x)
+    info = profile_information(pr, xs, max_iterations=cfg.max_iterations)
+    info, lower = checked_profile_information(pr, xs, info)
+    if lower is not None:
+        trial, x_t = joint_solve(pr.with_clock(lower[0]).relaid(), lower[1])
+        if trial.cost(x_t) < pr.cost(xs):
+            pr, xs = trial, x_t
+            info = profile_information(pr, xs, max_iterations=cfg.max_iterations)
+            info, _ = checked_profile_information(pr, xs, info)
     sol = Solution(xs, pr.cost(xs), problem.cost(x), 0, True, pr.clocks.copy())
     t1 = time.perf_counter()
-    info = profile_information(pr, xs, max_iterations=cfg.max_iterations)
     cov, clock_cov = marginal_covariances(pr, xs, with_clock=True, clock_information=info)
     return BatchResult(sol, cov, t1 - t0, time.perf_counter() - t1, clock_cov)
+
+
+#: Multiples of each offset's sigma at which :func:`checked_profile_information`
+#: reads the profile.
+PROFILE_CHECK_SIGMAS = (1.5, 3.0)
+#: The rise of the profile (cost units) below which a checked point counts as
+#: level with the minimum (:func:`profile_check_scale`): a point ``k`` sigmas
+#: out that rises less than this widens the sigma to ``k / sqrt(2 * this)`` sigmas.
+PROFILE_CHECK_FLOOR = 0.125
+
+
+def profile_check_scale(rise, k_sigmas) -> float:
+    r"""How much wider an offset's sigma must be for its profile's rise.
+
+    With the quadratic model of the profile (information ``J``, covariance
+    ``J^{-1}``), the profile at ``k`` sigmas along an offset's covariance
+    column rises by ``k^2 / 2``.  Where it rises by ``ΔP < k^2 / 2`` the
+    curvature at the minimum overstates what the data say out there; the
+    sigma whose quadratic rises by ``ΔP`` at the same distance (the secant) is
+
+    .. math::
+
+        s = \max\left(1, rac{k}{\sqrt{2 \max(ΔP, ΔP_0)}}
+ight)
+
+    times the curvature's, with ``ΔP_0`` = :data:`PROFILE_CHECK_FLOOR` (a
+    level or lower point).  Never below 1: a profile that rises faster than
+    its curvature says keeps the curvature's sigma.
+
+    Parameters
+    ----------
+    rise : array_like
+        ``ΔP`` at each checked point, cost units (GTSAM's ``error``:
+        half the whitened squares).
+    k_sigmas : array_like
+        The points' distances, sigmas (same shape).
+
+    Returns
+    -------
+    float
+    """
+    rise = np.asarray(rise, dtype=float)
+    k = np.asarray(k_sigmas, dtype=float)
+    if rise.size == 0:
+        return 1.0
+    return float(max(1.0, np.max(k / np.sqrt(2.0 * np.maximum(rise, PROFILE_CHECK_FLOOR)))))
+
+
+def check_profile(information, profile, k_sigmas=PROFILE_CHECK_SIGMAS, limits_s=None):
+    r"""The offsets' information widened where the profile rises less than it says.
+
+    For each offset ``j``, the profile is read at ``±k`` sigmas along the
+    covariance column ``u_j = Σ e_j / σ_j`` (offset ``j`` moves ``k σ_j``, the
+    others by their regression on it, so the quadratic model rises by exactly
+    ``k^2 / 2``); the scale ``s_j`` of :func:`profile_check_scale` widens that
+    offset:
+
+    .. math::
+
+        J' = D J D, \qquad D = \mathrm{diag}(1 / s_j),
+
+    so ``Σ' = diag(s) Σ diag(s)`` (correlations kept, each sigma times
+    ``s_j``; positive definite with ``J``).  The states' covariance grows
+    with it (:func:`dtrack.backend.batch.marginal_covariances`): a track whose
+    offsets could lie in another basin says so.
+
+    Parameters
+    ----------
+    information : ndarray, shape (c, c)
+        The profile's information at its minimum (the offsets' free ones).
+    profile : callable
+        ``profile(delta) -> (rise, state)``: the profile's rise with the
+        offsets moved by ``delta`` (shape (c,), s) from the minimum, and
+        whatever the caller wants back of that point (its track).
+    k_sigmas : sequence of float
+    limits_s : tuple of ndarray, optional
+        ``(lo, hi)``, shape (c,) each: points with a move outside
+        ``lo <= delta <= hi`` are not read, s.
+
+    Returns
+    -------
+    information : ndarray, shape (c, c)
+        ``J'`` (``information`` itself when it is not positive definite:
+        its sigmas are infinite already).
+    lowest : tuple or None
+        ``(delta, state)`` of the lowest point read when it lies more than
+        :data:`PROFILE_CHECK_FLOOR` below the minimum (a lower basin), else None.
+    scales : ndarray, shape (c,)
+    """
+    J = np.asarray(information, dtype=float)
+    c = J.shape[0]
+    scales = np.ones(c)
+    evals = np.linalg.eigvalsh(0.5 * (J + J.T)) if c else np.zeros(0)
+    if c == 0 or not np.all(evals > 0):
+        return J, None, scales
+    cov = np.linalg.inv(J)
+    lowest, lowest_rise = None, -PROFILE_CHECK_FLOOR
+    for j in range(c):
+        u = cov[:, j] / np.sqrt(cov[j, j])
+        rises, ks = [], []
+        for k in k_sigmas:
+            for sign in (1.0, -1.0):
+                delta = sign * k * u
+                if limits_s is not None and (np.any(delta < limits_s[0]) or np.any(delta > limits_s[1])):
+                    continue
+                rise, state = profile(delta)
+                rises.append(rise)
+                ks.append(k)
+                if rise < lowest_rise:
+                    lowest, lowest_rise = (delta, state), rise
+        scales[j] = profile_check_scale(rises, ks)
+    D = 1.0 / scales
+    return J * np.outer(D, D), lowest, scales
+
+
+def checked_profile_information(problem: Problem, x, information):
+    """:func:`check_profile` on the joint solution ``x`` of ``problem``: each
+    point's track re-solved with the offsets held there (the profile), each
+    offset kept within the scanned range (:func:`joint_solve`).
+
+    Returns
+    -------
+    information : ndarray, shape (n_clock, n_clock)
+    lower : tuple or None
+        ``(clock_s, x)`` of a point with a lower profile cost (every
+        receiver's offsets, s; its track), else None.
+    """
+    cfg = problem.config
+    free = problem.free_receivers
+    clock = problem.clocks
+    held = replace(problem, clock_free=None, clock_interp=problem.clock_free)
+    cost0 = problem.cost(x)
+
+    def profile(delta):
+        c = clock.copy()
+        c[free] += delta
+        pr = held.with_clock(c).relaid()
+        xs = levenberg_marquardt(pr, x, max_iterations=cfg.max_iterations).x
+        return problem.with_clock(c).relaid().cost(xs) - cost0, (c, xs)
+
+    bound = _bound_s(cfg)
+    info, lowest, _ = check_profile(information, profile, limits_s=(-bound - clock[free], bound - clock[free]))
+    return info, (None if lowest is None else lowest[1])
 
 
 def _bound_s(config) -> float:
@@ -448,3 +606,69 @@ def clock_report(estimate: ClockEstimate, problem: Problem, clock_covariance) ->
         if rid not in est.sigmas_s and rid != est.reference and rid not in est.unobservable:
             est.unobservable[rid] = "no Dopplers tracked"
     return est
+
+
+def offsets_bound(site: Site, measurements: DopplerMeasurements, truth: Truth, problem: Problem,
+                  calibration=None):
+    r"""What free clock offsets cost at best: the track's bound with the offsets known and free.
+
+    The information of the tracker's own model (its grid, window layout,
+    motion prior, noise and vertical motion: ``problem``'s, with
+    ``calibration`` applied) at the true states, with the receivers' offsets
+    known, and again with every receiver but the reference as a free offset
+    (at its true value).  At the truth ``A^T A`` is the Fisher information
+    (its expectation over the noise is itself: no residual term), so
+
+    .. math::
+
+        C_{known} = [J_{xx}^{-1}]_{kk}, \qquad
+        C_{free} = C_{known} + Y_k S^{-1} Y_k^T, \quad S = J_{cc} - J_{xc}^T J_{xx}^{-1} J_{xc}
+
+    (:func:`dtrack.backend.batch.marginal_covariances`, Gauss-Newton Schur
+    complement ``S``) are the posterior Cramer-Rao bounds of the two cases
+    on this model, and ``S^{-1}`` is the offsets' bound.  Their ratio is what
+    any estimator pays for not knowing the clocks (independent of the noise
+    draw).  With the offsets free, the track's time is the reference
+    receiver's: a common error of every other offset is the reference's
+    offset, and the track moves by its velocity times it.
+
+    Parameters
+    ----------
+    site : Site
+    measurements : DopplerMeasurements
+        Stamped on the true clock (the offsets' true values are 0 here: the
+        bound does not depend on where the stamps sit, only on the windows).
+    truth : Truth
+    problem : Problem
+        The tracker's problem of the case (grid step, vertical motion).
+    calibration : Calibration, optional
+        The noise and motion intensity to bound with (the tracker's estimate).
+
+    Returns
+    -------
+    known_m2, free_m2 : ndarray, shape (n, d, d)
+        Position bounds per state, m^2.
+    clock_m2 : ndarray, shape (n_clock, n_clock)
+        The free offsets' bound, s^2.
+    """
+    cfg = problem.config
+    n_rx = len(site.receivers)
+    have = np.bincount(problem.receiver_index, minlength=n_rx) > 0
+    free = have.copy()
+    free[0 if have[0] else int(np.argmax(have))] = False
+    out = []
+    for clock_free in (None, free):
+        pr = build_problem(site, measurements, cfg, step_s=problem.grid.step_s, clock_s=np.zeros(n_rx),
+                           clock_free=clock_free)
+        pos, vel = true_states(truth, pr.grid.t_s, site.target_altitude_m)
+        d = pr.dim
+        x = np.hstack([pos[:, :d], vel[:, :d]])
+        pr = pr.with_vertical(x, problem.vertical)
+        if calibration is not None:
+            pr = apply_calibration(pr, calibration)
+        if clock_free is None:
+            out.append(marginal_covariances(pr, x)[:, :d, :d])
+        else:
+            cov, clock_cov = marginal_covariances(pr, x, with_clock=True)
+            out += [cov[:, :d, :d], clock_cov]
+    return out[0], out[1], out[2]
