@@ -125,6 +125,7 @@ def clock_section(todo, args, figures):
             rows[key].append(out[1] if out else None)
             if out is not None and key in mean_nees:
                 mean_nees[key].append((float(np.mean(nees(out[0].track, truth))), out[0].track.dim))
+                detail.append(f"{key} mean NEES / dim {mean_nees[key][-1][0] / mean_nees[key][-1][1]:.2f}")
             if out is not None and key == "baseline" and "bound" in args.rows:
                 known, free, _ = offsets_bound(s, meas, truth, out[0].problem, out[0].calibration)
                 bounds["known"].append(known)
