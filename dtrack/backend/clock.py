@@ -390,23 +390,15 @@ def solve_batch_bounded(problem: Problem, x) -> BatchResult:
 
     The offsets' information is the profile's curvature
     (:func:`dtrack.backend.batch.profile_information`), checked against the
-    profile itself a few sigmas out (:func:`checked_profile_information`);
-    where the check finds a lower profile the joint solve starts again
-    from there (once), and the information is measured again.
+    profile itself a few sigmas out (:func:`checked_profile_information`).
     """
     cfg = problem.config
     t0 = time.perf_counter()
     pr, xs = joint_solve(problem, x)
-    info = profile_information(pr, xs, max_iterations=cfg.max_iterations)
-    info, lower = checked_profile_information(pr, xs, info)
-    if lower is not None:
-        trial, x_t = joint_solve(pr.with_clock(lower[0]).relaid(), lower[1])
-        if trial.cost(x_t) < pr.cost(xs):
-            pr, xs = trial, x_t
-            info = profile_information(pr, xs, max_iterations=cfg.max_iterations)
-            info, _ = checked_profile_information(pr, xs, info)
     sol = Solution(xs, pr.cost(xs), problem.cost(x), 0, True, pr.clocks.copy())
     t1 = time.perf_counter()
+    info = profile_information(pr, xs, max_iterations=cfg.max_iterations)
+    info = checked_profile_information(pr, xs, info)
     cov, clock_cov = marginal_covariances(pr, xs, with_clock=True, clock_information=info)
     return BatchResult(sol, cov, t1 - t0, time.perf_counter() - t1, clock_cov)
 
@@ -525,33 +517,49 @@ def check_profile(information, profile, k_sigmas=PROFILE_CHECK_SIGMAS, limits_s=
 
 
 def checked_profile_information(problem: Problem, x, information):
-    """:func:`check_profile` on the joint solution ``x`` of ``problem``: each
-    point's track re-solved with the offsets held there (the profile), each
-    offset kept within the scanned range (:func:`joint_solve`).
+    """:func:`check_profile` on the joint solution ``x`` of ``problem``: at each
+    point the track is re-solved with the offsets held there (the profile).
+
+    The profile is read on the Dopplers whose windows stay inside the track
+    for every point (as the coarse scan does): a window moved past the grid's
+    end is extrapolated by its Hermite cubic, whose cost means nothing (a
+    first version, reading every Doppler, found "lower" points 170 ms out that
+    were such extrapolations).  A lower point found is not followed: it only
+    widens the sigma (to :data:`PROFILE_CHECK_FLOOR`); the track stays the
+    joint solve's.
 
     Returns
     -------
-    information : ndarray, shape (n_clock, n_clock)
-    lower : tuple or None
-        ``(clock_s, x)`` of a point with a lower profile cost (every
-        receiver's offsets, s; its track), else None.
+    ndarray, shape (n_clock, n_clock)
+        The checked information.
     """
     cfg = problem.config
     free = problem.free_receivers
-    clock = problem.clocks
-    held = replace(problem, clock_free=None, clock_interp=problem.clock_free)
-    cost0 = problem.cost(x)
+    J = np.asarray(information, dtype=float)
+    if len(free) == 0 or not np.all(np.linalg.eigvalsh(0.5 * (J + J.T)) > 0):
+        return J
+    # the farthest any point moves each offset: k sigma along a covariance column
+    margin = np.zeros(len(clock := problem.clocks))
+    margin[free] = max(PROFILE_CHECK_SIGMAS) * np.sqrt(np.diag(np.linalg.inv(J)))
+    half = problem.layout.window_s / 2
+    t = problem.true_t_s
+    m = margin[problem.receiver_index]
+    t_lo, t_hi = problem.grid.t0_s, problem.grid.t0_s + (problem.grid.n - 1) * problem.grid.step_s
+    keep = (t - m - half >= t_lo) & (t + m + half <= t_hi)
+    sub = problem.select(keep)
+    held = replace(sub, clock_free=None, clock_interp=problem.clock_free)
+    x0 = levenberg_marquardt(held, x, max_iterations=cfg.max_iterations).x
+    cost0 = sub.cost(x0)
 
     def profile(delta):
         c = clock.copy()
         c[free] += delta
-        pr = held.with_clock(c).relaid()
-        xs = levenberg_marquardt(pr, x, max_iterations=cfg.max_iterations).x
-        return problem.with_clock(c).relaid().cost(xs) - cost0, (c, xs)
+        xs = levenberg_marquardt(held.with_clock(c).relaid(), x0, max_iterations=cfg.max_iterations).x
+        return sub.with_clock(c).relaid().cost(xs) - cost0, None
 
     bound = _bound_s(cfg)
-    info, lowest, _ = check_profile(information, profile, limits_s=(-bound - clock[free], bound - clock[free]))
-    return info, (None if lowest is None else lowest[1])
+    info, _, _ = check_profile(J, profile, limits_s=(-bound - clock[free], bound - clock[free]))
+    return info
 
 
 def _bound_s(config) -> float:
