@@ -50,17 +50,10 @@ from dtrack.backend.tracker import track_measurements  # noqa: E402
 from dtrack.evaluate.metrics import bound_error_quantile_m, error_quantile_m, nees, position_errors_m  # noqa: E402
 from dtrack.sim import DopplerSimConfig, Scenario, simulate_dopplers  # noqa: E402
 from dtrack.sim.doppler import truth_of  # noqa: E402
+from dtrack.evaluate.suite import parse_seeds  # noqa: E402
 
 #: An offset is "recovered" within this, s (the issue's target).
 WITHIN_S = 0.010
-
-
-def _seeds(text):
-    out = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b or a) + 1))
-    return out
 
 
 def cases(flights, sites, seeds, min_duration_s):
@@ -281,7 +274,7 @@ def main(argv=None):
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
     t0 = time.perf_counter()
-    todo = cases(args.flights.split(","), args.sites.split(","), _seeds(args.seeds), args.min_duration_s)
+    todo = cases(args.flights.split(","), args.sites.split(","), parse_seeds(args.seeds), args.min_duration_s)
     if args.limit:
         todo = todo[:: max(1, len(todo) // args.limit)][:args.limit]
     print(f"# {len(todo)} cases of at least {args.min_duration_s:g} s ({args.flights} x {args.sites} x seeds "

@@ -42,19 +42,12 @@ from dtrack.evaluate.metrics import error_quantile_m, position_errors_m  # noqa:
 from dtrack.sim import DopplerSimConfig, Scenario, simulate_dopplers  # noqa: E402
 from dtrack.sim.doppler import truth_of  # noqa: E402
 from dtrack.types import DopplerMeasurements  # noqa: E402
+from dtrack.evaluate.suite import parse_seeds  # noqa: E402
 
 
 #: A cut capture's track is "right" when its p90 is under this, m, or under
 #: twice the same case's full-capture p90 (a wrong start is metres off).
 RIGHT_M = 1.0
-
-
-def _seeds(text):
-    out = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b or a) + 1))
-    return out
 
 
 def make_case(flight, seed, site="paper"):
@@ -105,7 +98,7 @@ def main(argv=None):
     p.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = p.parse_args(argv)
     flights = args.flights.split(",")
-    seeds = _seeds(args.seeds)
+    seeds = parse_seeds(args.seeds)
     sections = args.sections.split(",")
     offsets = [float(x) for x in args.offsets_s.split(",")]
     lengths = [float(x) for x in args.lengths_s.split(",")]

@@ -60,6 +60,7 @@ from dtrack.pipeline import track_case  # noqa: E402
 from dtrack.sim import Scenario  # noqa: E402
 from dtrack.sim.echo import echo_snr_db  # noqa: E402
 from dtrack.sim.iq import IqSimConfig, mover_dopplers_hz, read_sim_info, write_iq_capture  # noqa: E402
+from dtrack.evaluate.suite import parse_seeds  # noqa: E402
 
 DEFAULT_RATE_HZ = IqSimConfig().sample_rate_hz
 
@@ -71,15 +72,6 @@ def sim_config(mover: str, duration_s: float, sample_rate_hz: float) -> IqSimCon
     d = IqSimConfig()
     return IqSimConfig(mover=mover, duration_s=duration_s, sample_rate_hz=sample_rate_hz,
                        echo_snr_db=d.echo_snr_db + gain, mover_snr_db=d.mover_snr_db + gain)
-
-
-def parse_seeds(text: str) -> list[int]:
-    """``"1,4,7"`` or ``"1-17"`` (or a mix)."""
-    out = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out.extend(range(int(a), int(b) + 1) if b else [int(a)])
-    return out
 
 
 def score_outputs(capture: Path, out: Path, config: FrontendConfig = FrontendConfig()) -> dict:

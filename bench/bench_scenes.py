@@ -45,18 +45,11 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from dtrack.evaluate.suite import parse_seeds  # noqa: E402
+
 #: The issue's targets.
 TARGETS = {"causal_runs_within_1p5": 0.95, "causal_pooled_ratio": 1.3, "beyond_3_sigma": 0.01,
            "hpl_coverage": 0.999, "trusted_bad": 0.01, "untrusted_good": 0.10, "final_ratio": 1.1}
-
-
-def parse_seeds(text: str) -> list[int]:
-    """``"0-299"``, ``"5"`` or ``"1,4,9-12"`` as a list of seeds."""
-    out = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b) + 1)) if b else [int(a)]
-    return out
 
 
 def dynamics_of(seed: int, dynamics: str) -> str:

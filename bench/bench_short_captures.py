@@ -41,14 +41,7 @@ from dtrack.backend.config import BackendConfig  # noqa: E402
 from dtrack.backend.models import ConstantVelocity  # noqa: E402
 from dtrack.backend.tracker import track_measurements  # noqa: E402
 from dtrack.evaluate.metrics import bound_error_quantile_m, error_quantile_m, position_errors_m, truth_at  # noqa: E402
-
-
-def _seeds(text):
-    out = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out += list(range(int(a), int(b or a) + 1))
-    return out
+from dtrack.evaluate.suite import parse_seeds  # noqa: E402
 
 
 def judge(site, meas, truth, config: BackendConfig, full_p90_m: float) -> dict:
@@ -86,7 +79,7 @@ def main(argv=None):
     lengths = [float(x) for x in args.lengths_s.split(",")]
     rows = []
     for flight in args.flights.split(","):
-        for seed in _seeds(args.seeds):
+        for seed in parse_seeds(args.seeds):
             site, meas, truth = make_case(flight, seed)
             full = track_measurements(site, meas, BackendConfig(mode="batch"))
             full_p90 = error_quantile_m(position_errors_m(full.track, truth)[1], 0.9)

@@ -12,7 +12,7 @@ import pytest
 from dtrack.backend.config import BackendConfig
 from dtrack.errors import InputError
 from dtrack.evaluate.seed_method import SeedConfig
-from dtrack.evaluate.suite import (COLUMNS, CaseSpec, SuiteOptions, aggregate, parse_spec, rows_of,
+from dtrack.evaluate.suite import (COLUMNS, CaseSpec, SuiteOptions, aggregate, parse_seeds, parse_spec, rows_of,
                                    run_suite)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -31,6 +31,17 @@ def test_parse_spec():
     with pytest.raises(InputError):
         parse_spec("nowhere:V:1")
 
+
+
+def test_parse_seeds_ranges_in_order_and_one_line_errors():
+    """Ranges are inclusive and kept in the order given (the benches' seed lists); a part
+    that is not a plain decimal integer or range is refused, naming the flag."""
+    assert parse_seeds("9-11,2,5-5") == [9, 10, 11, 2, 5]
+    for bad in ("1_0", "3-", "-2", "1,,2", "x", "1.5"):
+        with pytest.raises(InputError, match="^--seeds: "):
+            parse_seeds(bad)
+    with pytest.raises(InputError, match="^--spec: "):
+        parse_spec("paper:V:1_0")
 
 def _strip_times(results):
     rows = []

@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import re
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -95,6 +96,31 @@ class CaseSpec:
         return Path(folder)
 
 
+def parse_seeds(text: str, where: str = "--seeds") -> list[int]:
+    """Seeds from ``"0-299"``, ``"5"`` or ``"1,4,9-12"``, in the order given.
+
+    Parameters
+    ----------
+    text : str
+        Comma-separated integers and inclusive ranges ``LO-HI``.
+    where : str
+        The flag or field the text came from, named in the error.
+
+    Raises
+    ------
+    InputError
+        When a part is not an integer or a range of two (one line, exit status 2).
+    """
+    values = []
+    for chunk in text.split(","):
+        got = re.fullmatch(r"([0-9]+)(?:-([0-9]+))?", chunk.strip())
+        if got is None:
+            raise InputError(where, text, "seeds must be integers or ranges like 0-99")
+        lo, hi = int(got[1]), int(got[2] or got[1])
+        values.extend(range(lo, hi + 1))
+    return values
+
+
 def parse_spec(text: str) -> list[CaseSpec]:
     """Specs from ``SITE:FLIGHT:SEEDS[:key=value,...]``, e.g.
     ``paper:V:0-99`` or ``paper:U:3,5:noise_hz=2,outlier_fraction=0.05``."""
@@ -102,16 +128,7 @@ def parse_spec(text: str) -> list[CaseSpec]:
     if len(parts) < 3:
         raise InputError("--spec", text, "expected SITE:FLIGHT:SEEDS[:key=value,...]")
     site, flight, seeds = parts[0], parts[1], parts[2]
-    values = []
-    try:
-        for chunk in seeds.split(","):
-            if "-" in chunk:
-                lo, hi = chunk.split("-")
-                values.extend(range(int(lo), int(hi) + 1))
-            else:
-                values.append(int(chunk))
-    except ValueError:
-        raise InputError("--spec", text, f"seeds must be integers or ranges like 0-99, got {seeds!r}") from None
+    values = parse_seeds(seeds, where="--spec")
     extra = {}
     if len(parts) > 3 and parts[3]:
         allowed = {"noise_hz", "outlier_fraction", "dropout_probability", "speed_mps"}
