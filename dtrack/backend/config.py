@@ -180,6 +180,13 @@ class BackendConfig:
     consistency_units: int = param(400, "Online integrity: work budget per step of the consistency re-solves, "
                                    "beside background_units (work units, dtrack.backend.slices).",
                                    unit="units", ge=1)
+    consistency_lambda0: float = param(1e-8, "Online integrity: the consistency re-solve's first "
+                                       "Levenberg-Marquardt damping. It starts from the smoother's estimates "
+                                       "of the same Dopplers, near the minimum, where a larger damping only "
+                                       "holds the first Gauss-Newton steps back (2-minute curve flight, 58 "
+                                       "re-solves: 611 iterations at 1e-4, 497 at 1e-8, positions 0.9 mm "
+                                       "apart at most); a step that does not descend raises it "
+                                       "(dtrack.backend.online).", unit="1", gt=0)
     switch_margin: float = param(0.25, "Online: a start-up hypothesis replaces the active one only when its "
                                  "cost is lower by more than this, so near-ties do not flip-flop "
                                  "(docs/backend.md has the runs that set it).", unit=_COST, ge=0)

@@ -109,16 +109,6 @@ class OnlineResult:
     hypothesis_best: int = 0
 
 
-#: The consistency re-solve's first LM damping (``lm_steps``' ``lambda0``).  It starts
-#: from the smoother's estimates of the same Dopplers, near the minimum, where the
-#: default 1e-4 (meant for the initialiser's starts) only held the first three or four
-#: Gauss-Newton steps back: measured on the 2-minute curve flight's 58 re-solves, 611
-#: iterations in all with 1e-4, 533 with 1e-6, 497 with 1e-8, 504 with 1e-10, the
-#: positions 3e-5 m apart at the median, 0.9 mm at most (the 1e-9 tolerance's own
-#: spread).  A step that does not descend raises it as ever.
-CONSISTENCY_LAMBDA0 = 1e-8
-
-
 class Columns:
     """Named columns that grow by appending, stored in compact arrays.
 
@@ -597,7 +587,7 @@ class OnlineTracker:
                                  np.full(d, cfg.seed_prior_velocity_std_mps ** 2)])
         priors = [(0, x0[0], seed_cov)]
         sol = yield from lm_steps(pr, x0, priors=priors, max_iterations=cfg.max_iterations,
-                                  lambda0=CONSISTENCY_LAMBDA0)
+                                  lambda0=cfg.consistency_lambda0)
         k = self._grid_index(t_s) - k_first
         cov = marginal_covariances(pr, sol.x, priors=priors, states=[k])[0][:d, :d]
         yield lm_units(n)
