@@ -307,10 +307,11 @@ class LiveSession:
     def _step(self) -> bool:
         """Measure the next instant if every receiver can; returns True when one was measured."""
         for r in self.rx:                       # receivers not started yet
-            if r.rec is None:
-                c = r.input.pop()
-                if c is not None:
-                    self._join(r, c)
+            # every queued chunk wholly before the next instant is dropped here, not one a
+            # step: a receiver that queued older samples than the session's instant would
+            # otherwise fall further behind at each step and never join
+            while r.rec is None and (c := r.input.pop()) is not None:
+                self._join(r, c)
             if r.rec is not None and r.frontend is None:
                 need = int(self.fe.hop_s * r.rec.sample_rate_hz) + self.fe.eca_taps
                 self._pull(r, need)
