@@ -155,8 +155,11 @@ def test_session_replays_to_the_same_track(capture, tmp_path, listen, publish, l
     pub = None
     try:
         live.first_json(60)
+        # real time, not faster: on a slow or busy machine a session fed at twice real time
+        # fell behind (front end 2.2x real time at idle on a slow 2-core box) and caught too
+        # few of the 10 s (0-12 track points); what is compared below does not depend on it
         pub = Proc(dtrack("simulate", "--publish-from", capture, "--publish", publish.format(base),
-                          "--publish-layout", layout, "--publish-speed", 2), tmp_path / "pub.log")
+                          "--publish-layout", layout, "--publish-speed", 1), tmp_path / "pub.log")
         assert pub.wait(60) == 0
         live.kill(signal.SIGINT)
         assert live.wait(120) == 0, (tmp_path / "live.log").read_text()[-2000:]
