@@ -77,3 +77,21 @@ def test_without_the_altitude_search_a_wrong_height_is_trusted():
     r = run_batch(site, meas, cfg)
     assert _p90_m(r.solution.x, flight, r.problem.grid.t_s) > 5.0
     assert r.trust(cfg)[0]
+
+
+def test_the_track_follows_the_minimum_that_ranks_and_weighs_best_on_the_final_problem():
+    """V seed 113 of the 3d site: the track first followed ends 8 m too high
+    (p90 8.1 m against a 1.0 m bound, flagged); on the final, calibrated
+    problem the true height's minimum ranks better (by 1.6) and holds more
+    posterior mass (Laplace), so the final solve runs again from it.  The
+    track is then within its bound's scale, and still flagged: the other
+    height is within ln(1/risk)."""
+    site, flight, meas = _case("V", 113)
+    cfg = BackendConfig()
+    r = run_batch(site, meas, cfg)
+    t = r.problem.grid.t_s
+    assert _p90_m(r.solution.x, flight, t) < 1.5
+    assert max(_p90_m(h.x, flight, t) for h in r.hypotheses) > 5.0
+    assert min(h.rank for h in r.hypotheses) == r.hypotheses[r.hypothesis_best].rank
+    trusted, why = r.trust(cfg)
+    assert not trusted and any("altitude mirror" in w and "higher" in w for w in why)

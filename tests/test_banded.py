@@ -47,6 +47,8 @@ def test_band_solve_and_inverse_windows_equal_dense(n, u, block, monkeypatch):
     np.testing.assert_allclose(info.solve_damped(damping, rhs), np.linalg.solve(H + np.diag(damping), rhs),
                                rtol=1e-9, atol=1e-12)
     chol = info.cholesky()
+    sign, log_det = np.linalg.slogdet(H)
+    assert sign > 0 and chol.log_det() == pytest.approx(log_det, rel=1e-10, abs=1e-8)
     inv = np.linalg.inv(H)
     np.testing.assert_allclose(chol.solve(rhs[:, 0]), inv @ rhs[:, 0], rtol=1e-8, atol=1e-10 * np.abs(inv).max())
     seen = np.zeros(n, dtype=bool)

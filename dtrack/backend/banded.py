@@ -750,6 +750,11 @@ class BandedCholesky:
         self.n = cb.shape[1]
         self._patterns = {}  # (rows, columns) -> where a dense block's entries lie in the band
 
+    def log_det(self) -> float:
+        r"""``ln det H``: with ``H = D^{1/2} U^T U D^{1/2}``,
+        ``-2 \sum \ln s_i + 2 \sum \ln U_{ii}`` (``s``: ``scale``, ``D^{-1/2}``)."""
+        return float(2.0 * (np.log(self.cb[self.u]).sum() - np.log(self.scale).sum()))
+
     def solve(self, rhs) -> np.ndarray:
         """``H^{-1} rhs`` (``rhs`` of shape (n,) or (n, k))."""
         rhs = np.asarray(rhs, dtype=float)

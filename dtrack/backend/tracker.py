@@ -581,8 +581,12 @@ def run_batch(site: Site, measurements: DopplerMeasurements, config: BackendConf
     top = best(hyps)
     alive, followed = distinct_hypotheses(hyps, top, config)
     t1 = time.perf_counter()
-    problem, final, rejected, clock, calib = _with_clocks(site, measurements, problem, states[top], config)
+    start = problem
+    problem, final, rejected, clock, calib = _with_clocks(site, measurements, start, states[top], config)
     alive, followed, searched = final_hypotheses(problem, final.solution, alive, followed, region, config)
+    switched = _followed_again(site, measurements, start, problem, alive, followed, region, config)
+    if switched is not None:
+        problem, final, rejected, clock, calib, alive, followed, searched = switched
     t2 = time.perf_counter()
     test = chi_square_test(problem, final.solution.cost, config.chi2_confidence)
     return TrackerResult(problem, init, final.solution, final.covariance, test, rejected,
@@ -591,6 +595,61 @@ def run_batch(site: Site, measurements: DopplerMeasurements, config: BackendConf
                          track_from_states(problem, final.solution.x, final.covariance, alive, followed),
                          starts_tried_costs=tried, clock=clock, calibration=calib, hypotheses=alive,
                          hypothesis_best=followed, searched_whole_span=searched)
+
+
+def _followed_again(site: Site, measurements: DopplerMeasurements, start: Problem, final_problem: Problem,
+                    alive, followed: int, region, config: BackendConfig):
+    """The final solve from the alternative that ranks best on the final problem, when
+    it is not the one followed; None when the followed one stays.
+
+    The track to follow is chosen by rank before the calibration, on the
+    configured noise; :func:`final_hypotheses` ranks the alternatives again
+    on the final problem, whose noise and motion were estimated around the
+    followed track (which favours it).  An alternative that still ranks
+    better there, and holds more posterior mass too (:func:`_more_mass`), is
+    the likelier trajectory: the 3-D batch's altitude minima did so on
+    ``bench_3d.py``'s site3d seed 113, V and U, where that one was the truth
+    (0.95 and 0.98 m) and the track followed was 8.1 and 7.2 m off (flagged,
+    as an unresolved altitude mirror).  So the final solve
+    (calibration, outlier rejection, covariances) runs again from it, and the
+    hypotheses are ranked again on that problem; the switch is kept only when
+    the new track ranks best there too (so two solves never undo each
+    other), otherwise the first track stays.  Not with free clock offsets
+    (the alternatives' states hold none).
+
+    Returns
+    -------
+    tuple or None
+        ``(problem, final, rejected, clock, calibration, alive, followed,
+        searched)`` of the final solve from the better alternative.
+    """
+    if not alive or final_problem.n_clock:
+        return None
+    top = best(alive)
+    if (not alive[top].rank < alive[followed].rank or len(alive[top].x) != start.n_states
+            or not _more_mass(final_problem, alive[top], alive[followed])):
+        return None
+    problem, final, rejected, clock, calib = _with_clocks(site, measurements, start, alive[top].x, config)
+    alive2, followed2, searched = final_hypotheses(problem, final.solution, alive, top, region, config)
+    if alive2 and alive2[best(alive2)].rank < alive2[followed2].rank:
+        return None
+    return problem, final, rejected, clock, calib, alive2, followed2, searched
+
+
+def _more_mass(problem: Problem, h: Hypothesis, other: Hypothesis) -> bool:
+    r"""Whether ``h`` holds more posterior mass than ``other`` by Laplace's
+    approximation: ``rank + 1/2 ln det H`` lower (``H`` the information at
+    each minimum, :meth:`Problem.information`).  A minimum that is lower but
+    narrower may hold less (a near-tie in rank is then not a reason to switch):
+    ``bench_3d.py``'s site3d L105, whose better-ranked alternative (by 0.5)
+    is 9.7 m off, holds 1.1 less there; V/U113's hold 20 and 14 more."""
+    def log_det(x):
+        A, _, _ = problem.linearize_blocks(x)
+        return problem.information(A).cholesky(overwrite=True).log_det()
+    try:
+        return h.rank + 0.5 * log_det(h.x) < other.rank + 0.5 * log_det(other.x)
+    except np.linalg.LinAlgError:
+        return False
 
 
 def run_online(site: Site, batches: Iterable[MeasurementBatch], config: BackendConfig) -> TrackerResult:
