@@ -112,6 +112,16 @@ class FrontendConfig:
                                    "it claims is taken by the track (as ambiguous) when the track's echo was this "
                                    "much stronger than the mover's (median SNRs of their last six detections); "
                                    "else the track coasts (kalman.DopplerTracker._merged_is_mine).", unit="dB")
+    rate_bank_max_hz_s: float = param(0.0, "Rate-matched CAF: the block sums are also dechirped by "
+                                      "exp(-j pi r t^2) for the Doppler rates r = +-step .. +-max, each with "
+                                      "its CFAR, and per cell the strongest kept, so an echo whose Doppler "
+                                      "changes over the window is detected and measured unsmeared "
+                                      "(caf.dechirp_phases, detect.rate_matched_index; 0, the default, "
+                                      "disables: with 40 its extra false alarms confirmed false tracks, "
+                                      "docs/frontend.md).", unit="Hz/s", ge=0)
+    rate_bank_step_hz_s: float = param(20.0, "Spacing of those rates: a rate half a step off its nearest "
+                                       "loses at most the smear of step/2 over the window (0.4 dB at 10 Hz/s, "
+                                       "Hann, 0.5 s).", unit="Hz/s", gt=0)
     window_mean_correction: bool = param(True, "Smoothed output: add T^2 f'' (1/12 - m2) / 2 (m2 the taper's "
                                          "second moment), turning the taper-weighted mean Doppler that a CAF "
                                          "peak measures into the window mean of the contract "

@@ -90,6 +90,13 @@ def cfar_false_alarm_probability(gamma, half_length):
     return (1.0 + gamma / n) ** (-n)
 
 
+def cfar_gamma_for_false_alarm(probability, half_length):
+    """The ``gamma`` whose :func:`cfar_false_alarm_probability` is ``probability``:
+    ``2C (P^(-1/(2C)) - 1)``."""
+    n = 2 * half_length
+    return n * (probability ** (-1.0 / n) - 1.0)
+
+
 def refine_peak(power, index, step, rows=None):
     """Sub-bin position of a peak: vertex of a parabola through log power.
 
@@ -462,7 +469,41 @@ def _top_per_row(rows, value, n_top):
     return order[np.arange(len(r)) - first < n_top]
 
 
-def find_candidates_batch(doppler_hz, power, config, spectrum=None, response=None):
+def rate_matched_index(snr, margin_db):
+    r"""Which CAF of a bank of rate-matched CAFs wins each cell.
+
+    Row 0 is the plain CAF; a dechirped row ``r`` wins a cell only where its
+    power over its own CFAR noise exceeds row 0's by more than ``margin_db``
+    (so a steady echo, and the noise around it, keep the plain CAF's numbers
+    unless the gain is real).  Each row has its own noise estimate: the smear
+    of a steady echo in a dechirped CAF fills that CAF's training cells, not
+    the plain one's.
+
+    .. math::
+
+        k(f) = \arg\max_r \; \frac{P_r(f)}{N_r(f)\, m_r}, \qquad m_0 = 1, \;
+        m_{r>0} = 10^{\mathrm{margin}/10}
+
+    Parameters
+    ----------
+    snr : ndarray, shape (w, R, n)
+        ``P_r / N_r`` per window, rate and cell (linear).
+    margin_db : float
+
+    Returns
+    -------
+    ndarray of int, shape (w, n)
+        ``k(f)``.
+    """
+    q = np.asarray(snr)
+    others = q[:, 1:]
+    k_other = np.argmax(others, axis=1)
+    q_other = np.take_along_axis(others, k_other[:, None], axis=1)[:, 0]
+    return np.where(q_other > 10 ** (margin_db / 10) * q[:, 0], k_other + 1, 0)
+
+
+def find_candidates_batch(doppler_hz, power, config, spectrum=None, response=None, rate_margin_db=0.0,
+                          rates_hz_s=None):
     """:func:`find_candidates` of several CAFs, each stage one vectorised
     call for all of them (the per-hop Python and NumPy call overhead, not
     the arithmetic, is what detection costs: docs/roofline.md).
@@ -470,20 +511,38 @@ def find_candidates_batch(doppler_hz, power, config, spectrum=None, response=Non
     Parameters
     ----------
     doppler_hz : ndarray, shape (n,)
-    power : ndarray, shape (w, n)
-        One CAF per row.
+    power : ndarray, shape (w, n) or (w, R, n)
+        One CAF per row; or per row a bank of rate-matched CAFs (row 0 the
+        plain one, ``rates_hz_s`` their rates): each rate has its CFAR, a
+        cell is that of the rate :func:`rate_matched_index` picks, and each
+        peak is refined and split on the CAF of the rate that won its cell.
     config : FrontendConfig
-    spectrum : ndarray of complex, shape (w, n), optional
+    spectrum : ndarray of complex, shape of ``power``, optional
     response : TaperResponse, optional
+    rate_margin_db : float
+        :func:`rate_matched_index`'s margin (with a bank).
+    rates_hz_s : ndarray, shape (R,), optional
+        The bank's rates (Hz/s), for the output.
 
     Returns
     -------
     list of (doppler_hz, snr_db, noise)
-        Per row, what :func:`find_candidates` returns for it.
+        Per row, what :func:`find_candidates` returns for it; with a bank,
+        ``(doppler_hz, snr_db, noise, rate_hz_s, power)``: ``rate_hz_s`` the
+        rate of each candidate's CAF, ``noise`` and ``power`` (n,) those of
+        the rate that won each cell.
     """
     c = config
     power = np.asarray(power)
-    n_win, n = power.shape
+    bank = power.ndim == 3
+    if bank:
+        n_win, n_rate, n = power.shape
+        bank_power = power.reshape(n_win * n_rate, n)
+        bank_spectrum = None if spectrum is None else np.asarray(spectrum).reshape(n_win * n_rate, n)
+        rates = np.zeros(n_rate) if rates_hz_s is None else np.asarray(rates_hz_s, dtype=float)
+    else:
+        n_win, n = power.shape
+        n_rate, bank_power, bank_spectrum, rate_index = 1, power, spectrum, None
     df = float(doppler_hz[1] - doppler_hz[0])
     C = max(int(round(c.cfar_half_length_hz / df)), 1)
     G = int(round(c.cfar_guard_hz / df))
@@ -491,20 +550,42 @@ def find_candidates_batch(doppler_hz, power, config, spectrum=None, response=Non
     # The zero-Doppler residue of cancellation would raise the noise estimate
     # of every cell whose training cells reach it (masking slow targets):
     # the CFAR sees the median there instead.
-    p_cfar = np.array(power, dtype=float)
+    p_cfar = np.array(bank_power, dtype=float)
     p_cfar[:, np.abs(doppler_hz) < c.zero_doppler_exclusion_hz] = median_rows(p_cfar)[:, None]
     detected, noise = ca_cfar(p_cfar, c.cfar_gamma, C, G, circular=True, mode=c.cfar_mode)
-    rows, peaks = np.nonzero(local_peak_mask(p_cfar, detected))
+    if bank:
+        # Each rate's CFAR on its own CAF; per cell the winning rate's
+        # (rate_matched_index); peaks are local maxima of that power over
+        # noise (the rows' noise levels differ where an echo smears).
+        # The R - 1 dechirped CAFs together are held to the plain CAF's
+        # false-alarm probability (the cell-averaging formula), so the bank
+        # does not multiply the false alarms by R.
+        gamma_bank = cfar_gamma_for_false_alarm(cfar_false_alarm_probability(c.cfar_gamma, C) / (n_rate - 1), C)
+        ratio = (p_cfar / noise).reshape(n_win, n_rate, n)
+        detected = detected.reshape(n_win, n_rate, n)
+        detected[:, 1:] = ratio[:, 1:] > gamma_bank
+        detected = detected.reshape(n_win * n_rate, n)
+        rate_index = rate_matched_index(ratio, rate_margin_db)
+        cell = (np.arange(n_win)[:, None] * n_rate + rate_index, np.arange(n)[None, :])
+        power, p_cfar, noise, detected = bank_power[cell], p_cfar[cell], noise[cell], detected[cell]
+        rows, peaks = np.nonzero(local_peak_mask(np.take_along_axis(ratio, rate_index[:, None], 1)[:, 0],
+                                                 detected))
+    else:
+        rows, peaks = np.nonzero(local_peak_mask(p_cfar, detected))
     if peaks.size == 0:
-        return [(np.zeros(0), np.zeros(0), noise[w]) for w in range(n_win)]
-    offset, peak_power = refine_peak(power, peaks, df, rows)
+        return [(np.zeros(0), np.zeros(0), noise[w]) + ((np.zeros(0), power[w]) if bank else ())
+                for w in range(n_win)]
+    # The CAF each peak is measured on: its window's row of the bank, at the
+    # rate that won the peak's cell (the window's own CAF without a bank).
+    crow = rows if rate_index is None else rows * n_rate + rate_index[rows, peaks]
+    offset, peak_power = refine_peak(bank_power, peaks, df, crow)
     f = doppler_hz[peaks] + offset
     keep = np.ones(len(f), dtype=bool)
     if refine and c.near_zero_refine_hz > 0:
         near = np.flatnonzero(np.abs(f) < c.near_zero_refine_hz)
         js = near[_top_per_row(rows[near], peak_power[near], 3)]      # each CAF's strongest three
         if len(js):
-            fj, share = refine_near_zero(spectrum[rows[js]], doppler_hz, f[js], response, c.window_s)
+            fj, share = refine_near_zero(bank_spectrum[crow[js]], doppler_hz, f[js], response, c.window_s)
             f[js] = np.where(np.isfinite(fj), fj, f[js])
             keep[js] = ~(share < 0.5)
     keep &= (np.abs(f) >= c.zero_doppler_exclusion_hz) & (np.abs(f) <= c.doppler_max_hz)
@@ -523,7 +604,7 @@ def find_candidates_batch(doppler_hz, power, config, spectrum=None, response=Non
             around = (peaks[js][:, None, None] + shifts[None, :, None] + np.arange(-w, w + 1)[None, None, :]) % n
             side = power[rows[js][:, None, None], around].max(axis=(1, 2))
             keep[js[side > margin * peak_power[js]]] = False
-    rows, f, pk, idx = rows[keep], f[keep], peak_power[keep], peaks[keep]
+    rows, f, pk, idx, crow = rows[keep], f[keep], peak_power[keep], peaks[keep], crow[keep]
     noise_pk = noise[rows, idx]
     extra = np.zeros(0, dtype=int)
     if refine and c.split_misfit > 0 and len(f):
@@ -533,24 +614,72 @@ def find_candidates_batch(doppler_hz, power, config, spectrum=None, response=Non
         js = _top_per_row(rows, pk, 3)
         js = js[np.abs(f[js]) >= c.near_zero_refine_hz]
         if len(js):
-            one, two, fs2, p2 = split_two_echoes(spectrum[rows[js]], doppler_hz, f[js], response, c.window_s,
-                                                 min_misfit=c.split_misfit)
+            one, two, fs2, p2 = split_two_echoes(bank_spectrum[crow[js]], doppler_hz, f[js], response,
+                                                 c.window_s, min_misfit=c.split_misfit)
             split = (one > c.split_misfit) & (two < c.split_gain * one)
             js, fs2, p2 = js[split], fs2[split], p2[split]
+            # Neither echo of a pair is claimed stronger than the peak seen:
+            # two echoes closer than the resolution in anti-phase, or a fit
+            # that two nearly equal responses make ill-conditioned, give
+            # amplitudes that cancel each other (40-45 dB "echoes" beside
+            # 20-30 dB peaks on the real-dynamics bench, issue 16).
+            p2 = np.minimum(p2, pk[js][:, None])
             f[js], pk[js] = fs2[:, 0], p2[:, 0]
             extra = js
             extra_f, extra_p = fs2[:, 1], p2[:, 1]
+    rate = rates[crow % n_rate] if bank else None
     out = []
     for w in range(n_win):
         mine = rows == w
         fw, pw, nw = f[mine], pk[mine], noise_pk[mine]
+        rw = rate[mine] if bank else None
         if len(extra):
             ex = rows[extra] == w
             if ex.any():
                 fw = np.concatenate([fw, extra_f[ex]])
                 pw = np.concatenate([pw, extra_p[ex]])
                 nw = np.concatenate([nw, noise_pk[extra[ex]]])
+                rw = np.concatenate([rw, rate[extra[ex]]]) if bank else None
         order = np.argsort(pw)[::-1]
+        if bank:
+            order = order[smear_images(fw[order], rw[order], c.window_s)]
         snr = 10 * np.log10(np.maximum(pw[order], 1e-300) / nw[order])
-        out.append((fw[order], snr, noise[w]))
+        out.append((fw[order], snr, noise[w]) + ((rw[order], power[w]) if bank else ()))
     return out
+
+
+def smear_images(doppler_hz, rate_hz_s, window_s):
+    r"""Which peaks of a rate bank are echoes, not another rate's image of one.
+
+    An echo of Doppler ``f_j`` and rate ``r_j`` is, in the CAF dechirped for
+    ``r_i``, a chirp of rate ``r_j - r_i``: smeared over
+    ``f_j +- |r_i - r_j| T / 2``, with lobes that a CFAR may pass.  A peak at
+    another rate inside that span (plus the main lobe, ``1/T``) of a stronger
+    kept peak is such an image and is dropped; peaks of the same rate are
+    kept (the CFAR and the split resolved them in one CAF).  The
+    cancellation's zero-Doppler residue is such an echo, at 0 Hz and rate 0,
+    stronger than any (it is never a candidate itself: the exclusion and
+    :func:`refine_near_zero` remove it), so a dechirped CAF's peak within
+    ``|r| T / 2 + 1 / T`` of 0 Hz is its image.
+
+    Parameters
+    ----------
+    doppler_hz, rate_hz_s : ndarray, shape (m,)
+        The peaks, strongest first.
+    window_s : float
+        T, s.
+
+    Returns
+    -------
+    ndarray of int
+        Indices of the kept peaks, in order.
+    """
+    def image(i, f_hz, r_hz_s):
+        return r_hz_s != rate_hz_s[i] and abs(doppler_hz[i] - f_hz) <= abs(rate_hz_s[i] - r_hz_s) * window_s / 2 \
+            + 1.0 / window_s
+
+    keep = []
+    for i in range(len(doppler_hz)):
+        if not image(i, 0.0, 0.0) and not any(image(i, doppler_hz[j], rate_hz_s[j]) for j in keep):
+            keep.append(i)
+    return np.asarray(keep, dtype=int)

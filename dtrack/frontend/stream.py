@@ -35,7 +35,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from dtrack.errors import CaptureError
-from dtrack.frontend.caf import block_caf, fft_length, taper_window
+from dtrack.frontend.caf import block_caf, chirp_loss_db, dechirp_phases, fft_length, rate_bank_hz_s, taper_window
 from dtrack.frontend.cancel import (block_lag_products_ext, cancelled_block_products, column_set, edge_correction,
                                     edge_corrections, normal_equations_from_blocks, solve_weights)
 from dtrack.frontend.config import FrontendConfig
@@ -58,6 +58,7 @@ class InstantResult:
     snr_span_db: np.ndarray = None   # CAF over the CFAR noise estimate on the span, dB (SNR of filled instants)
     span_hz: np.ndarray = None
     gap: bool = False           # the window meets a gap of the recording: nothing measured
+    rate_hz_s: np.ndarray = None     # candidates' matched Doppler rates (the rate bank's; None without one)
 
     def snr_at(self, f_hz):
         """CAF power over the CFAR noise at Doppler ``f_hz``, dB."""
@@ -101,6 +102,15 @@ class ReceiverFrontend:
         self.t_b = ((np.arange(self.W) * self.L + (self.L - 1) / 2) / fs) - c.window_s / 2
         self.nfft = fft_length(self.W, c.zero_pad)
         self.taper = taper_window(c.taper, self.W)
+        # Rate-matched CAF (caf.dechirp_phases): the taper times each rate's
+        # dechirp, row 0 the plain taper.  A dechirped CAF wins a cell when it
+        # beats the plain one by more than the plain CAF's loss half a step
+        # off (detect.rate_matched_power): a rate nearer 0 than that is no gain.
+        self.rates = rate_bank_hz_s(c.rate_bank_max_hz_s, c.rate_bank_step_hz_s)
+        self.taper_bank = (self.taper[None, :] * dechirp_phases(self.rates, self.t_b)
+                           if len(self.rates) > 1 else self.taper[None, :])
+        self.rate_margin_db = (chirp_loss_db(self.taper, self.t_b, c.rate_bank_step_hz_s / 2)
+                               if len(self.rates) > 1 else 0.0)
         self.doppler = np.fft.fftshift(np.fft.fftfreq(self.nfft, d=c.block_s))
         self.span = np.abs(self.doppler) <= c.doppler_max_hz
         self._span_hz = self.doppler[self.span]
@@ -207,7 +217,8 @@ class ReceiverFrontend:
             gap = bool(self.rec.gaps) and self.rec.touches_gap(end - self.W * self.L - (self.K - 1), end)
             wins.append((qa[sl], xa[sl], edges[j:j + n_bound], gap))
         spectra = self._caf_batch([w for w in wins if not w[3]])
-        it = iter(zip(spectra, self._detect_batch(spectra)))
+        # kept per window: the plain CAF (what caf() gives) and the detections
+        it = iter(zip([(p[0], sp[0]) for p, sp in spectra], self._detect_batch(spectra)))
         for j, (qw, xw, bw, gap) in enumerate(wins):
             self._pending.append((k + j, qw, xw, bw, gap, None if gap else next(it)))
 
@@ -217,19 +228,27 @@ class ReceiverFrontend:
         spectrogram, ``(doppler_hz, snr_db, noise, span_db, snr_span_db)``."""
         if not spectra:
             return []
-        power = np.stack([p for p, _ in spectra])
-        found = find_candidates_batch(self.doppler, power, self.c, np.stack([sp for _, sp in spectra]),
-                                      self.response)
-        noise = np.stack([nz for _, _, nz in found])
+        bank = np.stack([p for p, _ in spectra])                    # (w, R, nfft)
+        spec = np.stack([sp for _, sp in spectra])
+        if bank.shape[1] == 1:
+            power = bank[:, 0]
+            found = find_candidates_batch(self.doppler, power, self.c, spec[:, 0], self.response)
+        else:   # the winning rate's power per cell
+            found = find_candidates_batch(self.doppler, bank, self.c, spec, self.response, self.rate_margin_db,
+                                          self.rates)
+            power = np.stack([fd[4] for fd in found])
+        noise = np.stack([fd[2] for fd in found])
         floor = median_rows(noise)
         p_span = np.maximum(power[:, self.span], 1e-300)
         span_db = (10 * np.log10(p_span / floor[:, None])).astype(np.float32)
         snr_span = (10 * np.log10(p_span / noise[:, self.span])).astype(np.float32)
-        return [(f, snr, nz, a, b) for (f, snr, nz), a, b in zip(found, span_db, snr_span)]
+        return [(fd[0], fd[1], fd[2], a, b, fd[3] if len(fd) > 3 else None)
+                for fd, a, b in zip(found, span_db, snr_span)]
 
     def _caf_batch(self, wins):
-        """``(power, spec)`` of each window ``(q, x, bounds, gap)``, as :meth:`caf`
-        computes them, batched over the windows where the columns are plain."""
+        """``(power, spec)`` of each window ``(q, x, bounds, gap)``, as :meth:`caf_bank`
+        computes them (shape (R, nfft): a row per rate of the bank), batched
+        over the windows where the columns are plain."""
         if not wins:
             return []
         plain = not np.any(self.freqs) and self.c.delay_search_samples == 0
@@ -237,7 +256,7 @@ class ReceiverFrontend:
             out = []
             for qw, xw, bw, _ in wins:
                 self.q, self.x, self.bounds = qw, xw, bw
-                out.append(self.caf())
+                out.append(self.caf_bank())
             return out
         taps = self.taps
         Q = np.stack([w[0].sum(axis=0) for w in wins])            # (n, K) window sums, as in caf()
@@ -250,23 +269,31 @@ class ReceiverFrontend:
         qs = np.stack([wi[0] for wi in wins])                      # (n, W, K)
         cols = qs if len(taps) == qs.shape[-1] else qs[:, :, taps]   # plain ECA: taps are 0..K-1, no copy
         z = np.stack([wi[1][:, 0] for wi in wins]) - np.matmul(cols, w[:, :, None])[:, :, 0]
-        spec = np.fft.fftshift(np.fft.fft(z * self.taper, n=self.nfft, axis=-1), axes=-1)
+        spec = np.fft.fftshift(np.fft.fft(z[:, None, :] * self.taper_bank, n=self.nfft, axis=-1), axes=-1)
         power = spec.real ** 2 + spec.imag ** 2
         return list(zip(power, spec))
 
     def caf(self):
-        """CAF power (nfft,) of the current window after full-window cancellation
-        (one window at a time: the reference for the batched path)."""
+        """CAF power (nfft,) and complex CAF of the current window after
+        full-window cancellation (one window at a time: the reference for the
+        batched path), without the rate bank."""
+        power, spec = self.caf_bank(self.taper[None, :])
+        return power[0], spec[0]
+
+    def caf_bank(self, taper_bank=None):
+        """:meth:`caf` for each rate of the bank (rows of ``taper_bank``,
+        default the receiver's): power and complex CAF, shape (R, nfft)."""
+        taper_bank = self.taper_bank if taper_bank is None else taper_bank
         half = self.c.window_s / 2
         edges = (self.bounds[0], -half, self.bounds[-1], half)
         A, p = normal_equations_from_blocks(self.q, self.x, self.t_b, self.taps, self.freqs, edges)
         w = solve_weights(A, p)
         z = cancelled_block_products(self.q, self.x, self.t_b, self.taps, self.freqs, w)
-        spec = np.fft.fftshift(np.fft.fft(z * self.taper, n=self.nfft))
+        spec = np.fft.fftshift(np.fft.fft(z * taper_bank, n=self.nfft, axis=-1), axes=-1)
         power = np.abs(spec) ** 2
         for d in range(1, self.c.delay_search_samples + 1):
             zd = cancelled_block_products(self.q, self.x, self.t_b, self.taps, self.freqs, w, delay=d)
-            power = np.maximum(power, block_caf(zd, self.c.block_s, self.nfft, self.taper)[1])
+            power = np.maximum(power, block_caf(zd, self.c.block_s, self.nfft, taper_bank)[1])
         return power, spec
 
     def samples_needed(self, k: int) -> int:
@@ -291,9 +318,9 @@ class ReceiverFrontend:
             none = np.zeros(0)
             return InstantResult(t, none, none, np.full(int(self.span.sum()), np.nan, np.float32),
                                  self.tracker.step(t, none, none), gap=True)
-        _, (cand_f, cand_snr, _, span_db, snr_span) = spectra
+        _, (cand_f, cand_snr, _, span_db, snr_span, cand_rate) = spectra
         step = self.tracker.step(t, cand_f, cand_snr)
-        return InstantResult(t, cand_f, cand_snr, span_db, step, snr_span, self._span_hz)
+        return InstantResult(t, cand_f, cand_snr, span_db, step, snr_span, self._span_hz, rate_hz_s=cand_rate)
 
 
 def _solve_batch(A, p):
