@@ -144,3 +144,31 @@ def test_a_split_pair_is_never_stronger_than_the_peak_it_splits():
         cells = np.abs(DOPPLER - f0) < 6
         top_db = 10 * np.log10(np.max(P[cells] / noise_est[cells]))
         assert np.all(snr[near] <= top_db + 0.3)
+
+
+def test_the_gamma_for_a_false_alarm_probability_inverts_the_formula():
+    from dtrack.frontend.detect import cfar_false_alarm_probability, cfar_gamma_for_false_alarm
+    for gamma, c in ((12.0, 32), (6.0, 16), (20.0, 8)):
+        p = cfar_false_alarm_probability(gamma, c)
+        assert cfar_gamma_for_false_alarm(p, c) == pytest.approx(gamma, rel=1e-10)
+
+
+def test_the_dechirped_cafs_together_add_the_plain_caf_s_false_alarms_not_four_times_them():
+    """Noise only, cell-averaging CFAR at gamma 6 (many false alarms, for the
+    statistics): the dechirped rows are held to the plain row's false-alarm
+    probability together, so the bank adds at most the plain CAF's false
+    alarms (measured 1.4x the plain count; with every CFAR at gamma 6, 2.3x:
+    a winner per cell and the image test keep it below R = 5)."""
+    from dataclasses import replace
+    cfg = replace(C, cfar_gamma=6.0, cfar_mode="ca", line_spacing_hz=0.0, split_misfit=0.0,
+                  near_zero_refine_hz=0.0, zero_doppler_exclusion_hz=0.0, doppler_max_hz=900.0)
+    rng = np.random.default_rng(5)
+    n_plain = n_bank = 0
+    for _ in range(40):
+        z = (rng.standard_normal((8, W)) + 1j * rng.standard_normal((8, W))) / np.sqrt(2)
+        spec = np.fft.fftshift(np.fft.fft(z[:, None, :] * BANK[None], n=NFFT, axis=-1), axes=-1)
+        P = spec.real ** 2 + spec.imag ** 2
+        n_bank += sum(len(o[0]) for o in find_candidates_batch(DOPPLER, P, cfg, spec, RESPONSE, MARGIN_DB, RATES))
+        n_plain += sum(len(o[0]) for o in find_candidates_batch(DOPPLER, P[:, 0], cfg, spec[:, 0], RESPONSE))
+    assert n_plain > 300
+    assert 1.1 * n_plain < n_bank < 1.8 * n_plain
