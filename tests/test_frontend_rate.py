@@ -172,3 +172,20 @@ def test_the_dechirped_cafs_together_add_the_plain_caf_s_false_alarms_not_four_t
         n_plain += sum(len(o[0]) for o in find_candidates_batch(DOPPLER, P[:, 0], cfg, spec[:, 0], RESPONSE))
     assert n_plain > 300
     assert 1.1 * n_plain < n_bank < 1.8 * n_plain
+
+
+def test_a_batch_of_banks_gives_each_window_its_own_candidates():
+    """:func:`find_candidates_batch` over several windows' banks equals the
+    windows one at a time (echoes at several rates, one window of noise)."""
+    rng = np.random.default_rng(11)
+    zs = [_echo(rng, 37.3 + 9 * k, r, -6.0) + _echo(rng, -61.0, -r / 2, -10.0)
+          for k, r in enumerate((0.0, 25.0, -40.0, 48.0))]
+    zs.append((rng.standard_normal(W) + 1j * rng.standard_normal(W)) / np.sqrt(2))
+    spec = np.fft.fftshift(np.fft.fft(np.stack(zs)[:, None, :] * BANK[None], n=NFFT, axis=-1), axes=-1)
+    P = spec.real ** 2 + spec.imag ** 2
+    batch = find_candidates_batch(DOPPLER, P, C, spec, RESPONSE, MARGIN_DB, RATES)
+    for w in range(len(zs)):
+        one = find_candidates_batch(DOPPLER, P[w:w + 1], C, spec[w:w + 1], RESPONSE, MARGIN_DB, RATES)[0]
+        for a, b in zip(batch[w], one):
+            np.testing.assert_array_equal(a, b)
+    assert sum(len(b[0]) for b in batch[:4]) >= 8       # both echoes of each window found
