@@ -131,7 +131,10 @@ def test_a_split_pair_is_never_stronger_than_the_peak_it_splits():
     cancel; neither candidate may report more than the CAF's peak power over
     the noise (``snr_db`` at most the largest cell's, to the parabola's
     interpolation, 0.3 dB)."""
+    from dataclasses import replace
+    uncapped = replace(C, split_power_cap=False)
     rng = np.random.default_rng(3)
+    above = 0
     for _ in range(40):
         f0 = 37.3 + rng.uniform(-1, 1)
         a = 10 ** (-2.0 / 20)
@@ -144,6 +147,10 @@ def test_a_split_pair_is_never_stronger_than_the_peak_it_splits():
         cells = np.abs(DOPPLER - f0) < 6
         top_db = 10 * np.log10(np.max(P[cells] / noise_est[cells]))
         assert np.all(snr[near] <= top_db + 0.3)
+        # without the cap (split_power_cap = False) the pair's amplitudes cancel: stronger than the CAF shows
+        f, snr, _ = find_candidates_batch(DOPPLER, P[None], uncapped, spec[None], RESPONSE)[0]
+        above += int(np.any(snr[np.abs(f - f0) < 6] > top_db + 0.3))
+    assert above >= 10
 
 
 def test_the_gamma_for_a_false_alarm_probability_inverts_the_formula():

@@ -49,6 +49,12 @@ class FrontendConfig:
                                 "merges with the drone (0 disables).", unit="1", ge=0)
     split_gain: float = param(0.25, "A peak is split only when the two-echo misfit is below this times the "
                               "one-echo misfit.", unit="1", ge=0)
+    split_power_cap: bool = param(True, "Neither echo of a split pair is reported stronger than the peak it "
+                                  "splits (an ill-conditioned pair fit gives 40-45 dB echoes that cancel, which "
+                                  "fooled merge_margin_db on V seed 88). False gives the SNRs before issue 16's "
+                                  "fourth round (docs/frontend.md: it moves other crossings both ways); the "
+                                  "rate bank needs it (its images otherwise split into echoes stronger than "
+                                  "the true one).")
     cfar_gamma: float = param(12.0, "CFAR scale: detect where power > gamma * mean of the training cells.",
                               unit="1", gt=0)
     cfar_mode: str = param("so", "ca: cell averaging (the seed's eq. 4); so: smallest-of, so that a strong "

@@ -623,7 +623,8 @@ def find_candidates_batch(doppler_hz, power, config, spectrum=None, response=Non
             # that two nearly equal responses make ill-conditioned, give
             # amplitudes that cancel each other (40-45 dB "echoes" beside
             # 20-30 dB peaks on the real-dynamics bench, issue 16).
-            p2 = np.minimum(p2, pk[js][:, None])
+            if c.split_power_cap:
+                p2 = np.minimum(p2, pk[js][:, None])
             f[js], pk[js] = fs2[:, 0], p2[:, 0]
             extra = js
             extra_f, extra_p = fs2[:, 1], p2[:, 1]
