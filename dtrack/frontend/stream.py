@@ -105,7 +105,7 @@ class ReceiverFrontend:
         # Rate-matched CAF (caf.dechirp_phases): the taper times each rate's
         # dechirp, row 0 the plain taper.  A dechirped CAF wins a cell when it
         # beats the plain one by more than the plain CAF's loss half a step
-        # off (detect.rate_matched_power): a rate nearer 0 than that is no gain.
+        # off (detect.rate_matched_index): a rate nearer 0 than that is no gain.
         self.rates = rate_bank_hz_s(c.rate_bank_max_hz_s, c.rate_bank_step_hz_s)
         self.taper_bank = (self.taper[None, :] * dechirp_phases(self.rates, self.t_b)
                            if len(self.rates) > 1 else self.taper[None, :])
@@ -223,9 +223,11 @@ class ReceiverFrontend:
             self._pending.append((k + j, qw, xw, bw, gap, None if gap else next(it)))
 
     def _detect_batch(self, spectra):
-        """Per window ``(power, spec)``: the candidates (:func:`find_candidates_batch`,
-        one vectorised call for the batch) and the span's dB rows of the
-        spectrogram, ``(doppler_hz, snr_db, noise, span_db, snr_span_db)``."""
+        """Per window ``(power, spec)`` (rows: the rate bank's CAFs): the
+        candidates (:func:`find_candidates_batch`, one vectorised call for the
+        batch) and the span's dB rows of the spectrogram, ``(doppler_hz,
+        snr_db, noise, span_db, snr_span_db, rate_hz_s)`` (``rate_hz_s`` None
+        without a bank; with one, the spectrogram is the winning rate's)."""
         if not spectra:
             return []
         bank = np.stack([p for p, _ in spectra])                    # (w, R, nfft)
