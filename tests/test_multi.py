@@ -619,3 +619,61 @@ def test_two_drones_near_one_altitude_leave_the_drone_undecided():
     assert abs(z[0] - site.target_altitude_m) < 1e-9 and abs(z[1] - z[0]) > 3.0
     why = mt.drone_alternatives(0)
     assert len(why) == 1 and why[0].startswith("target 1 may be the drone as well")
+
+
+# ------------------------------------------------------------------ tracklets
+
+def _two_curves(rate_a_hz_s, rate_b_hz_s, seed, miss=0.08, false_alarms=0.3, noise_hz=1.0):
+    """One receiver's detections of two straight Doppler curves that cross at t = 5 s
+    (10 Hz), 20 scans per second, misses and uniform false alarms; and each row's curve."""
+    from dtrack.types import Detections
+    rng = np.random.default_rng(seed)
+    t = np.round(np.arange(0.0, 10.0, 0.05), 6)
+    rows_t, rows_f, rows_s = [], [], []
+    for k, rate in enumerate((rate_a_hz_s, rate_b_hz_s)):
+        hit = rng.random(len(t)) > miss
+        rows_t.append(t[hit]); rows_f.append(10.0 + rate * (t[hit] - 5.0)
+                                             + noise_hz * rng.standard_normal(hit.sum()))
+        rows_s.append(np.full(hit.sum(), k))
+    n_fa = rng.poisson(false_alarms, len(t))
+    t_fa = np.repeat(t, n_fa)
+    rows_t.append(t_fa); rows_f.append(rng.uniform(-150.0, 150.0, len(t_fa))); rows_s.append(np.full(len(t_fa), -1))
+    tt, ff, ss = (np.concatenate(x) for x in (rows_t, rows_f, rows_s))
+    order = np.argsort(tt, kind="stable")
+    det = Detections(tt[order], np.full(len(tt), "rx1"), ff[order], np.full(len(tt), 20.0))
+    return det, ss[order]
+
+
+@pytest.mark.parametrize("rates", [(2.0, 0.0), (-6.0, 6.0)])
+def test_tracklets_do_not_switch_curves_where_two_dopplers_cross(rates):
+    """At a crossing of two Doppler curves (slow: rates 2 Hz/s apart, within 4 Hz for 4 s;
+    fast: 12 Hz/s apart) no tracklet holds a run of 5 or more detections of each curve
+    (against the curve each detection was drawn from), on 10 seeds; and outside the
+    crossing the tracklets still hold most of each curve's detections."""
+    from dtrack.backend.association import doppler_tracklets
+    for seed in range(10):
+        det, src = _two_curves(*rates, seed)
+        tls = doppler_tracklets(det, np.arange(len(det)), "rx1", noise_hz=1.0, min_hits=20)
+        far = np.abs((rates[0] - rates[1]) * (det.t_s - 5.0)) > 8.0   # the curves 8 Hz apart or more
+        held = np.zeros(len(det), dtype=bool)
+        for tl in tls:
+            s = src[tl.rows]
+            s = s[s >= 0]
+            runs = [(v, sum(1 for _ in g)) for v, g in __import__("itertools").groupby(s)]
+            long = {v for v, n in runs if n >= 5}
+            assert len(long) <= 1, (seed, rates, tl.t_first_s, tl.t_last_s, runs)
+            held[tl.rows] = True
+        assert held[far & (src >= 0)].mean() > 0.8, (seed, rates)
+
+
+def test_tracklet_of_one_curve_is_not_cut_by_false_alarms():
+    """False alarms (0.3 per scan over +-150 Hz) next to one curve do not cut its tracklet:
+    a single tracklet holds 95 % of the curve's detections, on 10 seeds."""
+    from dtrack.backend.association import doppler_tracklets
+    for seed in range(10):
+        det, src = _two_curves(2.0, 2.0, seed)         # one curve drawn twice: keep one
+        keep = np.flatnonzero(src != 1)
+        det = type(det)(det.t_s[keep], det.receiver[keep], det.doppler_hz[keep], det.snr_db[keep])
+        src = src[keep]
+        tls = doppler_tracklets(det, np.arange(len(det)), "rx1", noise_hz=1.0, min_hits=20)
+        assert np.isin(np.flatnonzero(src == 0), tls[0].rows).mean() > 0.95, seed

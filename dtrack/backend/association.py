@@ -68,8 +68,10 @@ class Tracklet:
 
 def doppler_tracklets(detections: Detections, rows, receiver: str, *, noise_hz: float,
                       rate_std_hz_s: float = 15.0, q_hz2_s3: float = 200.0, gate_sigma: float = 4.0,
-                      max_coast_s: float = 0.5, min_hits: int = 20) -> list:
+                      max_coast_s: float = 0.5, min_hits: int = 20, context_rows=None) -> list:
     """Link one receiver's detections into tracklets (constant-rate Kalman, nearest neighbour).
+
+    Where two curves meet, the tracklets end and are cut (:func:`split_at_meetings`).
 
     Parameters
     ----------
@@ -89,6 +91,11 @@ def doppler_tracklets(detections: Detections, rows, receiver: str, *, noise_hz: 
         A tracklet without a detection for longer than this ends, s.
     min_hits : int
         Tracklets with fewer detections are dropped (false alarms rarely line up).
+    context_rows : ndarray of int, optional
+        The receiver's detections a tracklet is cut beside (:func:`split_at_meetings`);
+        default ``rows``.  The multi-target tracker passes all of the receiver's
+        detections: a tracklet of the unexplained ones that runs beside a followed
+        mover's curve picks up the echoes that mover did not win, and so switches.
 
     Returns
     -------
@@ -134,10 +141,13 @@ def doppler_tracklets(detections: Detections, rows, receiver: str, *, noise_hz: 
                 tr["t"] = t
                 tr["rows"].append(int(rows[lo + j]))
                 used[j] = True
-        # two tracklets on one curve (one coasted through a miss while the
-        # other started): the one with fewer detections goes.  Two tracklets
-        # whose curves meet (Dopplers crossing) both end there: which one
-        # continues which is the joint association's decision, not this hint's.
+        # a fragment (fewer than min_hits detections) on another tracklet's
+        # curve goes.  Two tracklets whose curves meet both end there, their
+        # detections kept, whatever their rates (the same curve, or a crossing:
+        # two curves whose rates differ by 2 Hz/s stay within the gate for
+        # seconds, and the one kept would have gone on along either): which
+        # one continues which is the joint association's decision, not this
+        # hint's.
         if len(live) > 1:
             live.sort(key=lambda tr: -len(tr["rows"]))
             kept, ended = [], set()
@@ -145,8 +155,8 @@ def doppler_tracklets(detections: Detections, rows, receiver: str, *, noise_hz: 
                 dup = False
                 for j, o in enumerate(kept):
                     if abs(tr["x"][0] - o["x"][0]) < gate_sigma * noise_hz:
-                        if abs(tr["x"][1] - o["x"][1]) < rate_std_hz_s / 3 or len(tr["rows"]) < min_hits:
-                            dup = True      # the same curve, or a fragment on it
+                        if len(tr["rows"]) < min_hits:
+                            dup = True      # a fragment on it
                         else:
                             ended.add(j)
                             dup = True
@@ -160,9 +170,101 @@ def doppler_tracklets(detections: Detections, rows, receiver: str, *, noise_hz: 
             live.append({"x": np.array([z[j], 0.0]), "P": np.diag([R, rate_std_hz_s ** 2]), "t": t,
                          "rows": [int(rows[lo + j])]})
     done += live
-    out = [Tracklet(receiver, np.array(tr["rows"]), float(detections.t_s[tr["rows"][0]]),
-                    float(detections.t_s[tr["rows"][-1]])) for tr in done if len(tr["rows"]) >= min_hits]
+    if context_rows is None:
+        t_scan, f_scan = _scans(t_all, f_all)
+    else:
+        ctx = np.asarray(context_rows, dtype=int)
+        t_scan, f_scan = _scans(detections.t_s[ctx], detections.doppler_hz[ctx])
+    near_hz = gate_sigma * np.sqrt(2.0) * noise_hz
+    pieces = [p for tr in done
+              for p in split_at_meetings(detections, np.array(tr["rows"]), t_scan, f_scan, near_hz)]
+    out = [Tracklet(receiver, p, float(detections.t_s[p[0]]), float(detections.t_s[p[-1]]))
+           for p in pieces if len(p) >= min_hits]
     return sorted(out, key=lambda tr: -len(tr.rows))
+
+
+def _scans(t_s, doppler_hz):
+    """The scans (instants) of one receiver's candidate detections: their instants and,
+    per instant, the Dopplers there (a list of arrays)."""
+    order = np.argsort(t_s, kind="stable")
+    t, f = np.asarray(t_s)[order], np.asarray(doppler_hz)[order]
+    edges = np.flatnonzero(np.diff(t) > 1e-9) + 1
+    starts = np.r_[0, edges] if len(t) else np.zeros(0, dtype=int)
+    return t[starts], np.split(f, edges) if len(t) else []
+
+
+def split_at_meetings(detections: Detections, rows, t_scan_s, f_scan_hz, near_hz: float,
+                      persist_scans: int = 3, min_contested: int = 3) -> list:
+    """Cut a tracklet where another echo runs beside it (a meeting of two Doppler curves).
+
+    Where two movers' Doppler curves meet at one receiver, a nearest-neighbour
+    linker cannot tell which echo continues which: its tracklet may leave on
+    the other mover's curve (a switch), whatever rate it had, when the curves
+    stay close for seconds (a slow crossing: a drone and a walker whose rates
+    differ by 2 Hz/s stay within 4 Hz for 4 s).  So the tracklet ends there:
+    a detection of the tracklet is *contested* where the same receiver has
+    another detection at that instant within ``near_hz`` of it,
+
+    .. math::
+
+        \exists\, z' \ne z:\ |z' - z| \le g \sqrt{2}\, \sigma,
+
+    (``g`` the linker's gate in sigmas, ``sigma`` the detection noise: the
+    difference of two echoes on one curve has std ``sqrt(2) sigma``, so within
+    this the linker could have taken either).  A contested detection with
+    ``min_contested`` contested ones (itself included) within ``persist_scans``
+    scans of it (the other echo persists: a mover; false alarms, 0.3 per scan
+    over +-150 Hz, contest about 1 % of scans, three of seven about 5e-5 of
+    the time) is removed, and the tracklet is split there.  The pieces are pure on either side of the meeting; which
+    piece continues which is the joint association's decision
+    (:func:`assign_detections`), on every receiver's evidence.
+
+    Parameters
+    ----------
+    detections : Detections
+    rows : ndarray of int
+        The tracklet's rows, in time order.
+    t_scan_s : ndarray
+        The receiver's scan instants, increasing, s.
+    f_scan_hz : list of ndarray
+        The Dopplers of every candidate detection at each scan, Hz.
+    near_hz : float
+        Half-width of the contest, Hz.
+    persist_scans : int
+        Half-width of the window in which contested detections confirm each other, scans.
+    min_contested : int
+        Contested detections in that window that make a meeting.
+
+    Returns
+    -------
+    list of ndarray of int
+        The pieces, in time order (empty ones dropped).
+    """
+    rows = np.asarray(rows, dtype=int)
+    if len(rows) == 0:
+        return []
+    k = np.searchsorted(t_scan_s, detections.t_s[rows] - 1e-9)
+    contested = np.array([np.sum(np.abs(f_scan_hz[i] - f) <= near_hz) > 1
+                          for i, f in zip(k, detections.doppler_hz[rows])])
+    ks = k[contested]
+    confirmed = np.zeros(len(rows), dtype=bool)
+    if len(ks) >= min_contested:
+        around = (np.searchsorted(ks, ks + persist_scans, side="right")
+                  - np.searchsorted(ks, ks - persist_scans, side="left"))
+        confirmed[np.flatnonzero(contested)] = around >= min_contested
+    if not confirmed.any():
+        return [rows]
+    pieces, cur = [], []
+    for r, c in zip(rows, confirmed):
+        if c:
+            if cur:
+                pieces.append(np.array(cur))
+            cur = []
+        else:
+            cur.append(int(r))
+    if cur:
+        pieces.append(np.array(cur))
+    return pieces
 
 
 def pairing_cost(residual_hz, sigma_hz, detection_probability: float, clutter_density_per_hz: float):

@@ -391,7 +391,8 @@ class MultiTracker:
         for rid in self.site.receiver_ids:
             rows = free[d.receiver[free] == rid]
             tls = doppler_tracklets(d, rows, rid, noise_hz=self.config.noise_hz,
-                                    min_hits=int(round(m.tracklet_min_s / self.step_s)))
+                                    min_hits=int(round(m.tracklet_min_s / self.step_s)),
+                                    context_rows=np.flatnonzero(d.receiver == rid))
             per_rx.append(tls[:m.birth_tracklets])
         need = self.dim + 1
         n_rx = len(per_rx)
