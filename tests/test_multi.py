@@ -677,3 +677,22 @@ def test_tracklet_of_one_curve_is_not_cut_by_false_alarms():
         src = src[keep]
         tls = doppler_tracklets(det, np.arange(len(det)), "rx1", noise_hz=1.0, min_hits=20)
         assert np.isin(np.flatnonzero(src == 0), tls[0].rows).mean() > 0.95, seed
+
+
+@pytest.mark.parametrize("rates", [(2.0, 0.0), (-6.0, 6.0)])
+def test_tracklets_of_the_unexplained_echoes_are_cut_beside_a_followed_curve(rates):
+    """The multi-target tracker links the detections no mover explains: beside a followed
+    mover's curve that is its own curve plus the 30 % of the other's echoes the other did
+    not win.  Judged against every detection of the receiver (``context_rows``), no tracklet
+    of curve 0 holds more than 2 % of curve 1's echoes, on 10 seeds (linked alone, the
+    leftovers reach 11 % of a tracklet at the slow crossing)."""
+    from dtrack.backend.association import doppler_tracklets
+    for seed in range(10):
+        det, src = _two_curves(*rates, seed)
+        rng = np.random.default_rng(100 + seed)
+        free = np.flatnonzero((src != 1) | (rng.random(len(src)) < 0.3))
+        tls = doppler_tracklets(det, free, "rx1", noise_hz=1.0, min_hits=20, context_rows=np.arange(len(det)))
+        for tl in tls:
+            s = src[tl.rows]
+            if np.mean(s == 0) > 0.5:
+                assert np.mean(s == 1) <= 0.02, (seed, rates, tl.t_first_s, tl.t_last_s)
