@@ -68,7 +68,8 @@ class Tracklet:
 
 def doppler_tracklets(detections: Detections, rows, receiver: str, *, noise_hz: float,
                       rate_std_hz_s: float = 15.0, q_hz2_s3: float = 200.0, gate_sigma: float = 4.0,
-                      max_coast_s: float = 0.5, min_hits: int = 20, context_rows=None) -> list:
+                      max_coast_s: float = 0.5, min_hits: int = 20, meet_sigma: float | None = 3.0,
+                      context_rows=None) -> list:
     """Link one receiver's detections into tracklets (constant-rate Kalman, nearest neighbour).
 
     Where two curves meet, the tracklets end and are cut (:func:`split_at_meetings`).
@@ -91,6 +92,11 @@ def doppler_tracklets(detections: Detections, rows, receiver: str, *, noise_hz: 
         A tracklet without a detection for longer than this ends, s.
     min_hits : int
         Tracklets with fewer detections are dropped (false alarms rarely line up).
+    meet_sigma : float or None
+        A tracklet is cut where another echo is within ``meet_sigma * sqrt(2) * noise_hz``
+        of its own (:func:`split_at_meetings`); None: not cut, and two tracklets that meet
+        with rates closer than ``rate_std_hz_s / 3`` are one curve (the rule before
+        session link10).
     context_rows : ndarray of int, optional
         The receiver's detections a tracklet is cut beside (:func:`split_at_meetings`);
         default ``rows``.  The multi-target tracker passes all of the receiver's
@@ -142,12 +148,14 @@ def doppler_tracklets(detections: Detections, rows, receiver: str, *, noise_hz: 
                 tr["rows"].append(int(rows[lo + j]))
                 used[j] = True
         # a fragment (fewer than min_hits detections) on another tracklet's
-        # curve goes.  Two tracklets whose curves meet both end there, their
-        # detections kept, whatever their rates (the same curve, or a crossing:
-        # two curves whose rates differ by 2 Hz/s stay within the gate for
-        # seconds, and the one kept would have gone on along either): which
+        # curve goes.  Two tracklets whose curves meet both end there: which
         # one continues which is the joint association's decision, not this
-        # hint's.
+        # hint's.  Without meet_sigma (the rule before session link10) two
+        # whose rates differ by less than rate_std_hz_s / 3 are taken for one
+        # curve and the one with fewer detections goes, its detections with
+        # it; with meet_sigma both end whatever their rates, their detections
+        # kept (two curves whose rates differ by 2 Hz/s stay within the gate
+        # for seconds, and the one kept went on along either).
         if len(live) > 1:
             live.sort(key=lambda tr: -len(tr["rows"]))
             kept, ended = [], set()
@@ -155,8 +163,9 @@ def doppler_tracklets(detections: Detections, rows, receiver: str, *, noise_hz: 
                 dup = False
                 for j, o in enumerate(kept):
                     if abs(tr["x"][0] - o["x"][0]) < gate_sigma * noise_hz:
-                        if len(tr["rows"]) < min_hits:
-                            dup = True      # a fragment on it
+                        same = meet_sigma is None and abs(tr["x"][1] - o["x"][1]) < rate_std_hz_s / 3
+                        if same or len(tr["rows"]) < min_hits:
+                            dup = True      # the same curve, or a fragment on it
                         else:
                             ended.add(j)
                             dup = True
@@ -170,12 +179,16 @@ def doppler_tracklets(detections: Detections, rows, receiver: str, *, noise_hz: 
             live.append({"x": np.array([z[j], 0.0]), "P": np.diag([R, rate_std_hz_s ** 2]), "t": t,
                          "rows": [int(rows[lo + j])]})
     done += live
+    if meet_sigma is None:
+        out = [Tracklet(receiver, np.array(tr["rows"]), float(detections.t_s[tr["rows"][0]]),
+                        float(detections.t_s[tr["rows"][-1]])) for tr in done if len(tr["rows"]) >= min_hits]
+        return sorted(out, key=lambda tr: -len(tr.rows))
     if context_rows is None:
         t_scan, f_scan = _scans(t_all, f_all)
     else:
         ctx = np.asarray(context_rows, dtype=int)
         t_scan, f_scan = _scans(detections.t_s[ctx], detections.doppler_hz[ctx])
-    near_hz = gate_sigma * np.sqrt(2.0) * noise_hz
+    near_hz = meet_sigma * np.sqrt(2.0) * noise_hz
     pieces = [p for tr in done
               for p in split_at_meetings(detections, np.array(tr["rows"]), t_scan, f_scan, near_hz)]
     out = [Tracklet(receiver, p, float(detections.t_s[p[0]]), float(detections.t_s[p[-1]]))
@@ -195,7 +208,7 @@ def _scans(t_s, doppler_hz):
 
 def split_at_meetings(detections: Detections, rows, t_scan_s, f_scan_hz, near_hz: float,
                       persist_scans: int = 3, min_contested: int = 3) -> list:
-    """Cut a tracklet where another echo runs beside it (a meeting of two Doppler curves).
+    r"""Cut a tracklet where another echo runs beside it (a meeting of two Doppler curves).
 
     Where two movers' Doppler curves meet at one receiver, a nearest-neighbour
     linker cannot tell which echo continues which: its tracklet may leave on
@@ -207,11 +220,11 @@ def split_at_meetings(detections: Detections, rows, t_scan_s, f_scan_hz, near_hz
 
     .. math::
 
-        \exists\, z' \ne z:\ |z' - z| \le g \sqrt{2}\, \sigma,
+        \exists\, z' \ne z:\ |z' - z| \le k \sqrt{2}\, \sigma,
 
-    (``g`` the linker's gate in sigmas, ``sigma`` the detection noise: the
-    difference of two echoes on one curve has std ``sqrt(2) sigma``, so within
-    this the linker could have taken either).  A contested detection with
+    (``k`` = ``meet_sigma`` of :func:`doppler_tracklets`, 3; ``sigma`` the
+    detection noise: two echoes' difference has std ``sqrt(2) sigma``, so
+    within ``k`` of it one scan does not tell them apart).  A contested detection with
     ``min_contested`` contested ones (itself included) within ``persist_scans``
     scans of it (the other echo persists: a mover; false alarms, 0.3 per scan
     over +-150 Hz, contest about 1 % of scans, three of seven about 5e-5 of
