@@ -279,6 +279,9 @@ def main(argv=None):
                    help="--level iq: the back end's noise_model (default: capture_noise_model)")
     p.add_argument("--no-birth-growth", action="store_true",
                    help="Doppler level: MultiConfig(birth_growth=False), the births before session multi10")
+    p.add_argument("--tracklet-meet-sigma", type=float, default=None,
+                   help="Doppler level: MultiConfig(tracklet_meet_sigma=...), the births' tracklets cut where "
+                        "two Dopplers meet (session link10 measured 3)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--summarise", action="store_true", help="only summarise OUT/runs.json (a partial run too)")
     a = p.parse_args(argv)
@@ -292,7 +295,10 @@ def main(argv=None):
           if a.level == "iq" else None)
     seeds = ([int(x) for x in a.seed_list.split(",")] if a.seed_list
              else range(a.first_seed, a.first_seed + a.seeds))
-    multi = {"birth_growth": False} if a.no_birth_growth else None
+    multi = {"birth_growth": False} if a.no_birth_growth else {}
+    if a.tracklet_meet_sigma is not None:
+        multi["tracklet_meet_sigma"] = a.tracklet_meet_sigma
+    multi = multi or None
     jobs = [(sc, s, a.duration_s, a.layout, not a.no_single, iq, multi)
             for s in seeds for sc in a.scenes.split(",")]
     a.out.mkdir(parents=True, exist_ok=True)

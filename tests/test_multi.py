@@ -651,7 +651,7 @@ def test_tracklets_do_not_switch_curves_where_two_dopplers_cross(rates, meet_sig
     fast: 12 Hz/s apart), against the curve each detection was drawn from, on 10 seeds: no
     tracklet holds a run of ``longest_run`` or more detections of its minority curve, nor
     more than ``share`` of them (the linker before session link10: runs of 61 and 45 % on
-    the slow crossing, 8 and 11 % on the fast one).  The default cut (3 sigmas) leaves
+    the slow crossing, 8 and 11 % on the fast one).  The cut at 3 sigmas leaves
     runs of up to 5 at the edges of a slow crossing; 4 sigmas none.  Outside the crossing
     the tracklets still hold most of each curve's detections."""
     import itertools
@@ -683,7 +683,7 @@ def test_tracklet_of_one_curve_is_not_cut_by_false_alarms():
         keep = np.flatnonzero(src != 1)
         det = type(det)(det.t_s[keep], det.receiver[keep], det.doppler_hz[keep], det.snr_db[keep])
         src = src[keep]
-        tls = doppler_tracklets(det, np.arange(len(det)), "rx1", noise_hz=1.0, min_hits=20)
+        tls = doppler_tracklets(det, np.arange(len(det)), "rx1", noise_hz=1.0, min_hits=20, meet_sigma=3.0)
         assert np.isin(np.flatnonzero(src == 0), tls[0].rows).mean() > 0.95, seed
 
 
@@ -699,7 +699,8 @@ def test_tracklets_of_the_unexplained_echoes_are_cut_beside_a_followed_curve(rat
         det, src = _two_curves(*rates, seed)
         rng = np.random.default_rng(100 + seed)
         free = np.flatnonzero((src != 1) | (rng.random(len(src)) < 0.3))
-        tls = doppler_tracklets(det, free, "rx1", noise_hz=1.0, min_hits=20, context_rows=np.arange(len(det)))
+        tls = doppler_tracklets(det, free, "rx1", noise_hz=1.0, min_hits=20, meet_sigma=3.0,
+                                context_rows=np.arange(len(det)))
         for tl in tls:
             s = src[tl.rows]
             if np.mean(s == 0) > 0.5:

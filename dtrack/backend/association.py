@@ -68,7 +68,7 @@ class Tracklet:
 
 def doppler_tracklets(detections: Detections, rows, receiver: str, *, noise_hz: float,
                       rate_std_hz_s: float = 15.0, q_hz2_s3: float = 200.0, gate_sigma: float = 4.0,
-                      max_coast_s: float = 0.5, min_hits: int = 20, meet_sigma: float | None = 3.0,
+                      max_coast_s: float = 0.5, min_hits: int = 20, meet_sigma: float | None = None,
                       context_rows=None) -> list:
     """Link one receiver's detections into tracklets (constant-rate Kalman, nearest neighbour).
 
@@ -94,9 +94,9 @@ def doppler_tracklets(detections: Detections, rows, receiver: str, *, noise_hz: 
         Tracklets with fewer detections are dropped (false alarms rarely line up).
     meet_sigma : float or None
         A tracklet is cut where another echo is within ``meet_sigma * sqrt(2) * noise_hz``
-        of its own (:func:`split_at_meetings`); None: not cut, and two tracklets that meet
-        with rates closer than ``rate_std_hz_s / 3`` are one curve (the rule before
-        session link10).
+        of its own (:func:`split_at_meetings`; 3 was measured); None (default): not cut, and
+        two tracklets that meet with rates closer than ``rate_std_hz_s / 3`` are one curve
+        (the linker before session link10).
     context_rows : ndarray of int, optional
         The receiver's detections a tracklet is cut beside (:func:`split_at_meetings`);
         default ``rows``.  The multi-target tracker passes all of the receiver's
@@ -222,7 +222,7 @@ def split_at_meetings(detections: Detections, rows, t_scan_s, f_scan_hz, near_hz
 
         \exists\, z' \ne z:\ |z' - z| \le k \sqrt{2}\, \sigma,
 
-    (``k`` = ``meet_sigma`` of :func:`doppler_tracklets`, 3; ``sigma`` the
+    (``k`` = ``meet_sigma`` of :func:`doppler_tracklets`, e.g. 3; ``sigma`` the
     detection noise: two echoes' difference has std ``sqrt(2) sigma``, so
     within ``k`` of it one scan does not tell them apart).  A contested detection with
     ``min_contested`` contested ones (itself included) within ``persist_scans``

@@ -121,11 +121,11 @@ class MultiConfig:
                                  unit="count", ge=1)
     max_births: int = param(8, "Most movers born in one run.", unit="count", ge=1)
     tracklet_min_s: float = param(1.0, "Shortest per-receiver tracklet proposed for a birth.", unit="s", gt=0)
-    tracklet_meet_sigma: float | None = param(3.0, "A birth's per-receiver tracklet is cut where another echo "
+    tracklet_meet_sigma: float | None = param(None, "A birth's per-receiver tracklet is cut where another echo "
                                               "of that receiver is within this many sigmas of its own "
-                                              "(sigma = sqrt(2) noise_hz; association.split_at_meetings); "
-                                              "none: not cut, the linker before session link10.",
-                                              unit="sigma", gt=0)
+                                              "(sigma = sqrt(2) noise_hz; association.split_at_meetings; "
+                                              "3 was measured, docs/backend.md); none (not given): not cut, "
+                                              "the linker as before.", unit="sigma", gt=0)
     min_track_s: float = param(3.0, "A mover followed for less than this is deleted.", unit="s", gt=0)
     end_occupancy: float = param(0.4, "A mover's ends are trimmed to where, over one second, at least this "
                                  "share of its receiver-instants hold one of its detections.", unit="1",
