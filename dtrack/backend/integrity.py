@@ -57,6 +57,7 @@ of a mixture of fault hypotheses).
 from __future__ import annotations
 
 import numpy as np
+from scipy.signal import lfilter
 from scipy.stats import chi2
 
 #: Probability that the horizontal error lies within ``hpl_m``.
@@ -519,3 +520,143 @@ def causal_normalised_residuals(problem, t_rows_s, position_m, velocity_mps
     f = bistatic_doppler_hz(p, v, problem.illuminator_m[ok], problem.receiver_m[ok], problem.wavelength_m[ok])
     return (t[ok], (f - np.asarray(problem.doppler_hz)[ok]) / np.asarray(problem.sigma_hz)[ok],
             np.asarray(problem.receiver_index)[ok])
+
+
+#: Draws of the vertical motion for :func:`vertical_consider_covariance`.
+CONSIDER_DRAWS = 256
+
+
+def ou_window_means(t_s, window_s: float, sigma_mps: float, tau_s: float, draws: int,
+                    rng: np.random.Generator) -> np.ndarray:
+    r"""Draws of the mean of a zero-mean Gauss-Markov (OU) velocity over each window.
+
+    ``v`` is drawn exactly on a grid of step ``h = window_s / 10`` (``v_0 ~
+    N(0, sigma^2)``, ``v_j = a v_{j-1} + sigma sqrt(1 - a^2) w_j``, ``a =
+    exp(-h / tau)``, so ``E[v(t) v(t + s)] = sigma^2 exp(-|s| / tau)``), and
+    averaged over ``[t_i - T/2, t_i + T/2]`` by the trapezoid rule (its
+    variance is then :meth:`~dtrack.backend.models.VerticalMotion.window_variance_mps2`
+    to O(h^2)); ``window_s = 0``: ``v(t_i)`` itself.
+
+    Parameters
+    ----------
+    t_s : array_like, shape (m,)
+        Window centres, s.
+    window_s : float
+        Window length ``T``, s.
+    sigma_mps, tau_s : float
+        The process's standard deviation (m/s) and correlation time (s).
+    draws : int
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    ndarray, shape (m, draws)
+        m/s.
+    """
+    t = np.asarray(t_s, dtype=float)
+    T = float(window_s)
+    if T > 0:
+        h = T / 10.0
+        u = np.arange(t.min() - T / 2 - h, t.max() + T / 2 + 2 * h, h)
+    else:
+        u = np.unique(t)
+    a = np.exp(-np.diff(u) / tau_s)
+    x = rng.standard_normal((len(u), draws)) * sigma_mps
+    x[1:] *= np.sqrt(1.0 - a ** 2)[:, None]
+    if T > 0:   # a uniform grid: the recursion v_j = a v_{j-1} + x_j as one filter
+        v = lfilter([1.0], [1.0, -float(a[0]) if len(a) else 0.0], x, axis=0)
+    else:
+        v = x
+        for j in range(1, len(u)):
+            v[j] += a[j - 1] * v[j - 1]
+    if T <= 0:
+        return v[np.searchsorted(u, t)]
+    cum = np.concatenate([np.zeros((1, draws)), np.cumsum(0.5 * (v[1:] + v[:-1]) * h, axis=0)])
+    lo = (t - T / 2 - u[0]) / h
+    hi = (t + T / 2 - u[0]) / h
+
+    def integral(s):
+        j = np.clip(np.floor(s).astype(int), 0, len(u) - 2)
+        f = (s - j)[:, None]
+        # the trapezoid's integral of the linear interpolant up to a fraction f of cell j
+        return cum[j] + h * (f * v[j] + 0.5 * f ** 2 * (v[j + 1] - v[j]))
+
+    return (integral(hi) - integral(lo)) / T
+
+
+def vertical_consider_covariance(problem, x, sigma_mps: float, tau_s: float, draws: int = CONSIDER_DRAWS,
+                                 seed: int = 0) -> np.ndarray:
+    r"""What an unmodelled vertical velocity adds to a 2-D track's covariance
+    (a consider covariance).
+
+    Tracking at a known altitude takes ``v_z = 0``; a multirotor's ``v_z`` is a
+    zero-mean Gauss-Markov process (:class:`~dtrack.backend.models.VerticalMotion`)
+    that adds ``g_i m_i`` to Doppler ``i`` (``g_i = dh/dv_z`` at the track,
+    :meth:`~dtrack.backend.graph.Problem.vertical_gains`; ``m_i`` the
+    window mean of ``v_z``), one ``v_z`` for all receivers of an instant and
+    correlated over ``tau``.  At the optimum of the whitened problem ``(A, b)``
+    (:meth:`~dtrack.backend.graph.Problem.linearize`, ``H = A^T A``) that error
+    moves the estimate by
+
+    .. math::
+
+        \delta x = H^{-1} A_D^T\, \mathrm{diag}(s_i g_i)\, m, \qquad
+        C_c = \mathrm{E}[\delta x\, \delta x^T] = S\, \Sigma_m\, S^T ,\quad
+        S = H^{-1} A_D^T \mathrm{diag}(s_i g_i)
+
+    (``A_D`` the Doppler rows, ``s_i = sqrt(w_i) / sigma_i`` their whitening,
+    ``Sigma_m`` the covariance of the window means).  The smoother averages
+    many consecutive Dopplers, so a slow ``v_z`` does not average out and the
+    track takes it up as a bias: the solver's covariance ``H^{-1}`` does not
+    hold it, and the residuals do not show it (the track absorbed it).  The
+    diagonal blocks of ``C_c`` are estimated from ``draws`` draws of ``m``
+    (:func:`ou_window_means`; one banded solve each), their relative
+    standard error ``sqrt(2 / draws)`` (9 % for 256); the generator's seed is
+    fixed, so a track's covariance is reproducible.
+
+    Parameters
+    ----------
+    problem : dtrack.backend.graph.Problem
+        2-D, no free clock offsets.
+    x : ndarray, shape (n, 4)
+        The solution.
+    sigma_mps, tau_s : float
+        The vertical velocity's standard deviation (m/s) and correlation time (s).
+    draws : int
+    seed : int
+
+    Returns
+    -------
+    ndarray, shape (n, 4, 4)
+        Per state, the covariance of ``[p, v]`` it adds, m^2, m^2/s, m^2/s^2.
+
+    References
+    ----------
+    S. F. Schmidt, "Application of state-space methods to navigation
+    problems", Advances in Control Systems 3, 1966 (consider parameters);
+    B. D. Tapley, B. E. Schutz, G. H. Born, "Statistical Orbit
+    Determination", Elsevier, 2004, section 6.2 (consider covariance).
+    """
+    from dtrack.backend.graph import robust_weight_and_loss
+    if problem.dim != 2 or problem.n_clock:
+        raise ValueError("vertical_consider_covariance: a 2-D problem without free clock offsets")
+    n, s, m = problem.n_states, problem.state_size, problem.n_measurements
+    if sigma_mps <= 0 or m == 0:
+        return np.zeros((n, s, s))
+    A, _, _ = problem.linearize(x)
+    A_d = A[:m].T.tocsr()
+    chol = problem.information(A).cholesky(overwrite=True)
+    del A
+    err, _ = problem.doppler_residuals(x)
+    w, _ = robust_weight_and_loss(err / problem.sigma_hz, problem.config.robust, problem.config.robust_k)
+    gain = np.sqrt(w) / problem.sigma_hz * problem.vertical_gains(x)
+    rng = np.random.default_rng(seed)
+    out = np.zeros((n, s, s))
+    chunk = 32
+    for k0 in range(0, draws, chunk):
+        k = min(chunk, draws - k0)
+        mean = ou_window_means(problem.t_s, problem.layout.window_s, sigma_mps, tau_s, k, rng)
+        dx = chol.solve(A_d @ (gain[:, None] * mean)).reshape(n, s, k)
+        out += np.einsum("nik,njk->nij", dx, dx)
+    out /= draws
+    return 0.5 * (out + np.swapaxes(out, 1, 2))

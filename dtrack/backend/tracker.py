@@ -57,7 +57,8 @@ from dtrack.backend.config import BackendConfig
 from dtrack.backend.graph import Problem, build_problem, check_observable
 from dtrack.backend.hypotheses import Hypothesis, best, distinct
 from dtrack.backend.integrity import (causal_normalised_residuals, long_run_variance_factors,
-                                      track_protection_levels, unresolved_alternatives, unresolved_margin)
+                                      track_protection_levels, unresolved_alternatives, unresolved_margin,
+                                      vertical_consider_covariance)
 from dtrack.backend.initialiser import (ChiSquareTest, InitResult, altitude_search, altitude_separation_m,
                                        chi_square_test, extend_by_dead_reckoning, initialise)
 from dtrack.backend.models import infer_step_s, segment_index
@@ -296,9 +297,11 @@ class TrackerResult:
 def track_from_states(problem: Problem, x, covariance, hypotheses=(), best_index: int = 0) -> Track:
     """The track of states ``x`` (n, 2 d) and joint covariances (n, 2 d, 2 d) on the problem's grid,
     with its protection level ``hpl_m`` (of the ``hypotheses`` alive at the end too,
-    :func:`~dtrack.backend.integrity.track_protection_levels`)."""
+    :func:`~dtrack.backend.integrity.track_protection_levels`).  In 2-D at the known
+    altitude the position covariance also holds the error of the vertical motion
+    (:func:`vertical_consider`)."""
     d = problem.dim
-    cov = covariance[:, :d, :d].copy()
+    cov = covariance[:, :d, :d] + vertical_consider(problem, x)[:, :d, :d]
     hpl = track_protection_levels(x[:, :d], cov, problem.grid.step_s, hypotheses, best_index)
     # a local misfit widens the protection level (the covariance stays the solver's)
     err, _ = problem.doppler_residuals(x)
@@ -306,6 +309,27 @@ def track_from_states(problem: Problem, x, covariance, hypotheses=(), best_index
                                   problem.config.integrity_window_s, problem.config.integrity_block_s, centred=True)
     hpl = hpl * np.sqrt(f)
     return Track(problem.grid.t_s.copy(), x[:, :d].copy(), x[:, d:].copy(), cov, {"hpl_m": hpl})
+
+
+def vertical_consider(problem: Problem, x) -> np.ndarray:
+    """The covariance (n, 2 d, 2 d) that the vertical motion of a 2-D track at the known
+    altitude adds (:func:`~dtrack.backend.integrity.vertical_consider_covariance`), with
+    ``vertical_consider`` on; zeros in 3-D, with free clock offsets or with it off.
+
+    Its standard deviation is ``vertical_speed_std_mps`` (the multirotor the tracker
+    expects), or the calibration's estimate where that is larger: the estimate from the
+    residuals is no bound, since the track takes up a slow vertical velocity's error
+    and the residuals do not show it (docs/backend.md, *The vertical motion in the
+    covariance*)."""
+    c = problem.config
+    zero = np.zeros((problem.n_states, problem.state_size, problem.state_size))
+    if not c.vertical_consider or problem.dim != 2 or problem.n_clock:
+        return zero
+    sigma = max(float(c.vertical_speed_std_mps),
+                float(problem.vertical.sigma_mps) if problem.vertical is not None else 0.0)
+    if sigma <= 0:
+        return zero
+    return vertical_consider_covariance(problem, x, sigma, c.vertical_tau_s)
 
 
 def inflate_by_misfit(online: OnlineResult, config: BackendConfig) -> OnlineResult:
