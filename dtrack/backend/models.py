@@ -422,9 +422,11 @@ class VerticalMotion:
     Counting the temporal part in the weights (``sigma_f^2`` times the
     Dopplers per independent one, about ``2 tau / hop`` = 40) was measured
     and dropped: it weights the data 40 times less against the motion prior
-    and made the real-dynamics tracks worse (docs/backend.md); the emitted
-    covariance gets the correlation from the residuals instead (the long-run
-    variance factor of :mod:`dtrack.backend.integrity`).
+    and made the real-dynamics tracks worse (docs/backend.md); the smoothed
+    track's covariance gets the correlation's effect as a consider covariance
+    instead (:func:`dtrack.backend.integrity.vertical_consider_covariance`),
+    and the causal one the long-run variance factor of the residuals
+    (:mod:`dtrack.backend.integrity`).
 
     Attributes
     ----------
