@@ -57,6 +57,7 @@ of a mixture of fault hypotheses).
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.signal import lfilter
 from scipy.stats import chi2
 
@@ -643,20 +644,28 @@ def vertical_consider_covariance(problem, x, sigma_mps: float, tau_s: float, dra
     n, s, m = problem.n_states, problem.state_size, problem.n_measurements
     if sigma_mps <= 0 or m == 0:
         return np.zeros((n, s, s))
-    A, _, _ = problem.linearize(x)
-    A_d = A[:m].T.tocsr()
+    # H as the solvers have it (block rows, banded); A_D^T from the Doppler terms
+    A, _, _ = problem.linearize_blocks(x)
     chol = problem.information(A).cholesky(overwrite=True)
     del A
-    err, _ = problem.doppler_residuals(x)
+    err, terms = problem.doppler_residuals(x)
     w, _ = robust_weight_and_loss(err / problem.sigma_hz, problem.config.robust, problem.config.robust_k)
-    gain = np.sqrt(w) / problem.sigma_hz * problem.vertical_gains(x)
+    scale = np.sqrt(w) / problem.sigma_hz
+    d, lay = problem.dim, problem.layout
+    index = (lay.start_index, lay.start_index, lay.end_index, lay.end_index)
+    roles = problem._doppler_roles()
+    rows = np.concatenate([np.repeat(np.arange(m), d) for _ in roles])
+    cols = np.concatenate([(index[r][:, None] * s + (r % 2) * d + np.arange(d)[None]).ravel() for r in roles])
+    vals = np.concatenate([(terms[r] * scale[:, None]).ravel() for r in roles])
+    A_dt = sp.csr_matrix((vals, (cols, rows)), shape=(n * s, m))
+    gain = scale * problem.vertical_gains(x)
     rng = np.random.default_rng(seed)
     out = np.zeros((n, s, s))
     chunk = 32
     for k0 in range(0, draws, chunk):
         k = min(chunk, draws - k0)
         mean = ou_window_means(problem.t_s, problem.layout.window_s, sigma_mps, tau_s, k, rng)
-        dx = chol.solve(A_d @ (gain[:, None] * mean)).reshape(n, s, k)
+        dx = chol.solve(A_dt @ (gain[:, None] * mean)).reshape(n, s, k)
         out += np.einsum("nik,njk->nij", dx, dx)
     out /= draws
     return 0.5 * (out + np.swapaxes(out, 1, 2))
