@@ -95,3 +95,22 @@ def test_without_the_re_solve_the_same_track_is_overconfident():
     _, res, beyond, covered = _scene_run(2, "ideal", consistency_check_s=0.0)
     np.testing.assert_array_equal(res.position_m, res_on.position_m)
     assert beyond > 0.5 and covered < 0.5
+
+
+def test_a_pruned_wrong_start_stays_covered_until_a_re_solve_checks_it():
+    """Scene 736 (an ideal 'turns' flight at 0.9 m/s, 3 receivers), tracked as the
+    pipeline does (track_online.csv: the misfit factor applied): the start-up's
+    hypotheses are pruned at 5.6 s to a mode 28.6 m off, which a consistency
+    re-solve (6.5 s) and the switch at 9.35 s correct.  Before, the single
+    mode's hpl_m was 8.9-9.6 m from 5.65 to 6.45 s; the pruned modes' spread is
+    now held until a re-solve is adopted, and hpl_m holds the error there."""
+    from dtrack.backend.tracker import track_measurements
+    scene = draw_scene(736, "ideal")
+    rng = np.random.default_rng(scene.seed + 1_000_003)  # as write_scene_case draws the noise
+    meas, _, _ = simulate_dopplers(scene.site, scene.flight, rng, DopplerSimConfig(noise_hz=scene.noise_hz))
+    cfg = BackendConfig(mode="online", noise_hz=scene.noise_hz)
+    track = track_measurements(scene.site, meas, cfg).causal_track
+    err = np.linalg.norm(track.position_m - scene.flight.position_at(track.t_s)[:, :2], axis=1)
+    early = (track.t_s >= float(meas.t_s.min()) + cfg.startup_s - 1e-9) & (track.t_s <= 7.0)
+    assert early.sum() >= 40 and np.median(err[early]) > 20.0        # the wrong mode
+    assert np.all(err[early] <= np.asarray(track.extra["hpl_m"])[early])

@@ -206,6 +206,9 @@ class OnlineTracker:
         self._consistency: Sliced | None = None  # the consistency re-solve in progress (own budget)
         self._next_consistency_s = float("inf")  # when the next one is due, s
         self._widening: np.ndarray | None = None  # the last one's widening (d, d), m^2, held after it
+        # the hypotheses' spread sum_j w_j (mu_j - p)(mu_j - p)^T at the last emission with several
+        # (d, d), m^2: held once they are pruned to one, until a consistency re-solve is adopted
+        self._held_spread: np.ndarray | None = None
         self.consistency: list[dict] = []     # each finished one: t_s, adopted_t_s, separation_m, ...
         self._queued: list[Hypothesis] = []  # the initialiser's minima waiting for a re-check
         self._units_step = 0                  # background work units done in this step
@@ -367,6 +370,7 @@ class OnlineTracker:
         self.emitted = Columns(t_s=(), p=(d,), v=(d,), cov=(d, d), cov_mode=(d, d), cov_smoother=(d, d),
                                latency_ms=(), cpu_ms=(), work_units=(), step_ms=(), step_cpu_ms=())
         self._widening = np.zeros((d, d))
+        self._held_spread = None
         self.alternatives = Columns(row=(), hypothesis=(), emitted=(), weight=(), p=(d,))
         self.startup_s = float(buf[-1].t_s - buf[0].t_s)
         self._buffer = []
@@ -440,6 +444,10 @@ class OnlineTracker:
         cov_smoother = np.array(cov[:d, :d])
         # the last consistency re-solve's widening (0 until one has finished)
         cov_mode = cov_smoother + self._widening
+        if len(self._hyps) < 2 and self._held_spread is not None:
+            # the prune decided on evidence that no re-solve has checked yet: until one is
+            # adopted, the pruned modes' spread stays in the covariance (issue 9, seed 736)
+            cov_mode = cov_mode + self._held_spread
         self._pending_alternatives = []
         p, v, cov = self._mixture(k, np.array(p[:d]), np.array(v[:d]), cov_mode)
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and np.all(np.isfinite(cov))):
@@ -487,6 +495,7 @@ class OnlineTracker:
         # the information, of modes metres apart is nearly the same
         emitted_cov = mixture_covariance(p, cov, mus, np.repeat(cov[None], len(others), axis=0),
                                          np.r_[w[self._active], w[others]])
+        self._held_spread = emitted_cov - cov     # sum_j w_j (mu_j - p)(mu_j - p)^T (one covariance)
         # recorded once the estimate is emitted (:meth:`_emit_from_smoother`)
         self._pending_alternatives = [(self._active, 1, w[self._active], p)] + [
             (j, 0, w[j], mu) for j, mu in zip(others, mus)]
@@ -553,6 +562,7 @@ class OnlineTracker:
             self.consistency.append({**out, "error": "no finite widening"})
             return
         self._widening = widening
+        self._held_spread = None
         self.consistency.append({**out, "adopted_t_s": float(t_s), "first_step": task.first_step,
                                  "last_step": self._step, "units": task.units})
 
