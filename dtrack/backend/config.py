@@ -67,8 +67,8 @@ class BackendConfig:
     vertical_consider: bool = param(True, "2-D at the known altitude: the smoothed track's covariance and "
                                     "hpl_m also hold the error that the vertical motion (vertical_speed_std_mps, "
                                     "vertical_tau_s, or the estimate where larger) causes through the Dopplers' "
-                                    "vertical sensitivities, a consider covariance "
-                                    "(dtrack.backend.integrity.vertical_consider_covariance): the track takes up "
+                                    "vertical sensitivities, a consider covariance (docs/backend.md, The vertical "
+                                    "motion in the covariance): the track takes up "
                                     "a slow vertical velocity as a bias that neither the solver's covariance nor "
                                     "the residuals show.  Off: the solver's covariance alone.")
     vertical_online: bool = param(False, "Also give the causal (fixed-lag) track's factors the vertical motion "
