@@ -64,13 +64,15 @@ class BackendConfig:
                                     "component beside each receiver's noise, dtrack.backend.calibration): "
                                     "online on the start-up's Dopplers, then on the whole segment in the "
                                     "final smoothing and in batch.")
-    vertical_consider: bool = param(True, "2-D at the known altitude: the smoothed track's covariance and "
+    vertical_consider: bool = param(False, "2-D at the known altitude: the smoothed track's covariance and "
                                     "hpl_m also hold the error that the vertical motion (vertical_speed_std_mps, "
                                     "vertical_tau_s, or the estimate where larger) causes through the Dopplers' "
                                     "vertical sensitivities, a consider covariance (docs/backend.md, The vertical "
                                     "motion in the covariance): the track takes up "
                                     "a slow vertical velocity as a bias that neither the solver's covariance nor "
-                                    "the residuals show.  Off: the solver's covariance alone.")
+                                    "the residuals show.  Off (the default): the solver's covariance alone; on, a level "
+                                    "flight's covariance is widened as much (median hpl_m 0.9 -> 14 m on ideal scenes) "
+                                    "and a 30-minute flight's final smoothing needs about 230 MB more.")
     vertical_online: bool = param(False, "Also give the causal (fixed-lag) track's factors the vertical motion "
                                   "(its sigma estimated on the start-up's Dopplers when estimate_vertical is "
                                   "on); off: the causal track weighs the Dopplers by their noise alone and the "
