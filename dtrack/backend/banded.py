@@ -537,6 +537,26 @@ class BlockJacobian:
                 _sum_rows(info, g)
         return info
 
+    def row_scaled(self, factor) -> "BlockJacobian":
+        """``diag(factor) A``: the block rows' values scaled per row (a copy), the
+        links kept (their rows' factors must be 1: they are constant blocks).
+
+        Parameters
+        ----------
+        factor : ndarray, shape (rows,)
+        """
+        factor = np.asarray(factor, dtype=float)
+        groups = []
+        for g in self.groups:
+            if isinstance(g, LinkRows):
+                if len(g) and not np.all(factor[g.row0:g.row0 + len(g)] == 1.0):
+                    raise ValueError("BlockJacobian.row_scaled: the links' rows are constant (factor 1)")
+                groups.append(g)
+            else:
+                groups.append(BlockRows(g.rows, g.states, g.values * factor[g.rows, None, None], g.size,
+                                        g.present))
+        return BlockJacobian(groups, self.shape)
+
     def rmatvec(self, y) -> np.ndarray:
         """``A^T y``."""
         y = np.asarray(y, dtype=float)

@@ -91,8 +91,8 @@ def levenberg_marquardt(problem: Problem, x0, *, priors=(), max_iterations: int 
 
 
 def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
-             relative_tol: float = 1e-9, lambda0: float = 1e-4):
-    """Levenberg-Marquardt (module doc) as a generator of work.
+             relative_tol: float = 1e-9, lambda0: float = 1e-4, curvature: str = "irls"):
+    r"""Levenberg-Marquardt (module doc) as a generator of work.
 
     Yields the work units (:func:`dtrack.backend.slices.lm_units`) of each
     linearisation and of each trial step (damped solve and cost; without free
@@ -100,7 +100,22 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
     and returns the :class:`Solution`.  Its numbers do not depend on how it
     is run: :func:`levenberg_marquardt` drains it in one go, the online
     tracker a bounded number of units per step (:class:`~dtrack.backend.slices.Sliced`).
+
+    ``curvature``: ``"irls"`` solves with ``H = A^T A = J^T W J`` (the robust
+    loss's weights fixed within an iteration: linear convergence where many
+    rows are clipped, about 18 % of Gaussian rows for Huber's k = 1.345).
+    ``"exact"`` uses the Gauss-Newton curvature of the robust cost itself,
+    ``H = A^T diag(c) A`` (:meth:`Problem.curvature_rows`; Huber: the
+    clipped rows' ``rho'' = 0`` leave ``H``), from the first iteration
+    whose clipped rows are those of the linearisation before it (the
+    active set has settled: Newton's step on a piecewise quadratic); before
+    that, and for the rest of the solve once such a step is not accepted
+    or its system is singular, the IRLS one at the same damping.  The
+    gradient ``A^T b`` is exact either way, so both descend to the same
+    minimum (to the tolerances); a loss without the ratio (Cauchy) stays IRLS.
     """
+    if curvature not in ("irls", "exact"):
+        raise ValueError(f"lm_steps: unknown curvature {curvature!r}")
     units = lm_units(problem.n_states)
     x = np.array(x0, dtype=float)
     if not np.all(np.isfinite(x)):
@@ -121,8 +136,14 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
     lam = lambda0
     converged = False
     it = 0
+    exact = curvature == "exact"
+    clipped = None
     for it in range(1, max_iterations + 1):
-        system = _NormalEquations(A, problem)
+        factor = problem.curvature_rows(b) if exact else None
+        # the exact curvature once the clipped rows are those of the last linearisation
+        newton = factor is not None and clipped is not None and np.array_equal(factor, clipped)
+        clipped = factor
+        system = _NormalEquations(A, problem, factor if newton else None)
         if it == 1:
             release_freed_memory(system.nbytes)  # a long track: big arrays unmapped when freed from now on
         g = system.gradient(b)
@@ -133,7 +154,12 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
             try:
                 delta = system.solve_damped(lam * diag, -g)
             except (RuntimeError, np.linalg.LinAlgError):
-                lam *= 10
+                if system.row_factor is not None:  # (singular without the clipped rows)
+                    exact = False
+                    system = system.irls()
+                    diag = system.diagonal() + 1e-9
+                else:
+                    lam *= 10
                 yield units
                 continue
             trial = x + delta.reshape(x.shape)
@@ -146,8 +172,16 @@ def lm_steps(problem: Problem, x0, *, priors=(), max_iterations: int = 50,
             if np.isfinite(trial_cost) and trial_cost <= cost:
                 accepted = True
                 break
-            lam *= 10
             at_trial = None
+            if system.row_factor is not None:
+                # a rejected step on the exact curvature: far from the minimum the
+                # clipped rows' (zero) curvature understates the cost's; IRLS from
+                # here on, at the same damping
+                exact = False
+                system = system.irls()
+                diag = system.diagonal() + 1e-9
+                continue
+            lam *= 10
         freed = system.nbytes
         del system  # the next linearisation's band replaces it (one band alive at a time)
         release_freed_memory(freed)
@@ -185,20 +219,29 @@ class _NormalEquations:
     offsets' columns couple every state they see, so with them a sparse LU.
     """
 
-    def __init__(self, A, problem: Problem):
+    def __init__(self, A, problem: Problem, row_factor=None):
         self._A = A
+        self.row_factor = row_factor
+        # H = A^T diag(row_factor) A (lm_steps' curvature), the gradient A^T b
+        self._A_H = A if row_factor is None else (
+            A.row_scaled(np.sqrt(row_factor)) if isinstance(A, BlockJacobian)
+            else sp.diags(np.sqrt(row_factor)) @ A)
         self._problem = problem
         self._band = self._H = None
         if problem.n_clock:
-            self._H = (A.T @ A).tocsc()
+            self._H = (self._A_H.T @ self._A_H).tocsc()
             self._diagonal = self._H.diagonal()
         else:
-            self._band = problem.information(A)
+            self._band = problem.information(self._A_H)
             self._diagonal = self._band.diagonal()
         #: what it holds (the Jacobian and the band or the sparse H), bytes
         self.nbytes = (A.nbytes if isinstance(A, BlockJacobian) else A.data.nbytes + A.indices.nbytes
                        + A.indptr.nbytes) + (self._band.ab.nbytes if self._band is not None
                                              else self._H.data.nbytes + self._H.indices.nbytes)
+
+    def irls(self) -> "_NormalEquations":
+        """The same linearisation with ``H = A^T A`` (no row factor)."""
+        return _NormalEquations(self._A, self._problem)
 
     def diagonal(self) -> np.ndarray:
         return self._diagonal
@@ -211,7 +254,7 @@ class _NormalEquations:
         """``(H + diag(damping))^{-1} rhs``; raises LinAlgError or RuntimeError when singular."""
         if self._H is not None:
             return spla.splu(self._H + sp.diags(damping, format="csc"), permc_spec="COLAMD").solve(rhs)
-        band = self._band if self._band is not None else self._problem.information(self._A)
+        band = self._band if self._band is not None else self._problem.information(self._A_H)
         self._band = None
         return band.solve_damped(damping, rhs, overwrite=True)
 

@@ -113,6 +113,30 @@ def robust_weight_and_loss(r, robust: str, k: float):
     raise ValueError(f"unknown robust loss {robust!r}")
 
 
+def robust_curvature_ratio(b, robust: str, k: float):
+    r"""``rho''(r) / w(r)`` of each whitened row ``b = sqrt(w) r`` (:func:`robust_weight_and_loss`).
+
+    A row of the whitened Jacobian ``A`` is ``sqrt(w) J / sigma``, so
+    ``A^T b = J^T psi / sigma`` with ``psi = rho'(r) = w r`` is the exact
+    gradient of ``sum rho``, and ``A^T A = J^T W J / sigma^2`` is the
+    iteratively reweighted (IRLS) curvature.  The Gauss-Newton curvature of
+    the robust cost itself, ``J^T diag(rho'') J / sigma^2``, is
+    ``A^T diag(c) A`` with ``c = rho'' / w``.  Huber: ``rho'' = 1``, ``w = 1``
+    for ``|r| <= k`` (then ``|b| = |r| <= k``) and ``rho'' = 0`` beyond
+    (where ``|b| = sqrt(k |r|) > k``), so ``c = [|b| <= k]``, read off ``b``
+    alone.  None: ``c = 1``.  Cauchy has ``rho'' < 0`` beyond ``k``: no
+    ratio (None), the IRLS curvature is kept.
+    """
+    b = np.asarray(b, dtype=float)
+    if robust == "none":
+        return np.ones_like(b)
+    if robust == "huber":
+        return (np.abs(b) <= k).astype(float)
+    if robust == "cauchy":
+        return None
+    raise ValueError(f"unknown robust loss {robust!r}")
+
+
 @dataclass
 class Problem:
     """A case's estimation problem on a state grid (see module doc).
@@ -712,6 +736,19 @@ class Problem:
         for k, mean, cov in priors:
             Rp = np.linalg.inv(np.linalg.cholesky(np.asarray(cov, dtype=float)))
             yield k, Rp, Rp @ (x[k] - np.asarray(mean, dtype=float))
+
+    def curvature_rows(self, b):
+        """Per row of :meth:`linearize_blocks` (or :meth:`linearize`) at some ``x``
+        with residuals ``b``: the factor ``c`` that makes ``A^T diag(c) A`` the
+        Gauss-Newton curvature of the robust cost itself instead of the IRLS one
+        (:func:`robust_curvature_ratio` on the Doppler rows, the first
+        ``n_measurements``; 1 on the quadratic rows after them: links, priors,
+        clock priors).  None when the loss has no such ratio.
+        """
+        c = robust_curvature_ratio(b[:self.n_measurements], self.config.robust, self.config.robust_k)
+        if c is None:
+            return None
+        return np.concatenate([c, np.ones(len(b) - len(c))])
 
     def cost(self, x, priors=()) -> float:
         """The nonlinear cost at ``x`` without forming Jacobians."""

@@ -586,8 +586,10 @@ class OnlineTracker:
         seed_cov = np.diag(np.r_[np.full(d, cfg.seed_prior_position_std_m ** 2),
                                  np.full(d, cfg.seed_prior_velocity_std_mps ** 2)])
         priors = [(0, x0[0], seed_cov)]
+        # the exact Huber curvature once the clipped rows settle: the same minimum in
+        # about 0.8x the work of IRLS (docs/backend.md, issue 15)
         sol = yield from lm_steps(pr, x0, priors=priors, max_iterations=cfg.max_iterations,
-                                  lambda0=cfg.consistency_lambda0)
+                                  lambda0=cfg.consistency_lambda0, curvature="exact")
         k = self._grid_index(t_s) - k_first
         cov = marginal_covariances(pr, sol.x, priors=priors, states=[k])[0][:d, :d]
         yield lm_units(n)
