@@ -4,7 +4,8 @@
     nice -n 10 python bench/bench_long_flight.py [--minutes 2,10,30] [--mode online] [--code DIR]
 
 Each flight (a Doppler-level ``curve`` flight of ``dtrack.sim`` on the paper
-site, seed 0) is simulated once into ``--cache`` and then tracked in a fresh
+site, seed 0) is simulated once into ``--cache`` (by default a folder under
+the system's temporary folder) and then tracked in a fresh
 process, so each run's peak RSS is its own (imports, the Doppler table and
 the tracker; not the simulator).  Printed per flight: wall time of
 ``track_measurements`` (online, then the final smoothing), the peak RSS and
@@ -29,6 +30,7 @@ import os
 import resource
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -119,7 +121,9 @@ def main(argv=None):
     ap.add_argument("--minutes", default="2,10,30", help="flight lengths, comma-separated")
     ap.add_argument("--mode", default="online", choices=("online", "batch"))
     ap.add_argument("--code", default=str(ROOT), help="checkout whose dtrack is run")
-    ap.add_argument("--cache", default=str(ROOT / "out" / "bench_long_flight"))
+    ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "dtrack-bench-long-flight"),
+                    help="folder of the simulated flights (made if missing; default: under the system's "
+                         "temporary folder, never inside the repository)")
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:

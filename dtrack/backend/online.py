@@ -69,7 +69,9 @@ class OnlineResult:
     rebuilds : list of dict
         Failed updates and how the track was recovered.
     problem : Problem
-        The whole case's problem (for the final smoothing).
+        The whole case's problem (for the final smoothing); in a
+        :class:`~dtrack.backend.tracker.TrackerResult`, the final one (after
+        the calibration and the outlier rejection: not kept through the smoothing).
     x_online : ndarray (n, 2 d)
         Last online estimate of every state (when it left the lag or at the end).
     steps : dict of str to ndarray

@@ -368,7 +368,10 @@ def reject_outliers(site: Site, measurements: DopplerMeasurements, problem: Prob
     outlier's pull but still feels it); LM restarts from ``x`` on the
     inliers, with the same calibration.  (Here and in :func:`run_batch`,
     :func:`run_online`, a noise left to "auto" is that of a Doppler case:
-    :func:`~dtrack.backend.noise.resolve_noise`.)
+    :func:`~dtrack.backend.noise.resolve_noise`.)  The two halves are
+    :func:`inlier_problem` and :func:`solve_inliers`, so that a caller can
+    drop its own references to ``problem`` between them (a long flight's
+    re-solve needs the memory).
 
     With free clock offsets the inliers keep the problem's grid and the
     offsets stay free (the re-solve moves them with the track).
@@ -382,30 +385,42 @@ def reject_outliers(site: Site, measurements: DopplerMeasurements, problem: Prob
         The solve with covariances.
     n_rejected : int
     """
+    pr, n_rejected = inlier_problem(site, measurements, problem, x, config, calibration)
+    return (*solve_inliers(pr, x, config), n_rejected)
+
+
+def inlier_problem(site: Site, measurements: DopplerMeasurements, problem: Problem, x,
+                   config: BackendConfig, calibration: Calibration | None = None) -> tuple[Problem, int]:
+    """The problem :func:`reject_outliers` re-solves and the number of Dopplers dropped:
+    ``problem`` itself (0 dropped) when none is, or when dropping them would change the
+    grid (rejection at the very ends: the robust solution is kept)."""
     config = resolve_noise(config, capture=False)
-
-    def solved(pr):
-        # free offsets: kept within the scanned range (clock.joint_solve)
-        res = solve_batch_bounded(pr, x) if pr.n_clock else solve_batch(pr, x, max_iterations=config.max_iterations)
-        return res.solution.problem_of(pr), res
-
     keep = _inlier_mask(problem, x, config, calibration)
     n_rejected = int((~keep).sum())
     if config.reject_sigma <= 0 or n_rejected == 0:
-        return (*solved(problem), 0)
+        return problem, 0
     if problem.n_clock:
-        return (*solved(problem.select(keep)), n_rejected)
+        return problem.select(keep), n_rejected
     inliers = DopplerMeasurements(measurements.t_s[keep], measurements.receiver[keep],
                                   measurements.doppler_hz[keep])
     pr = build_problem(site, inliers, config, step_s=problem.grid.step_s)
     del inliers, keep  # the problem holds its own arrays (a long flight's solve needs its memory)
     if pr.grid.n != problem.grid.n or abs(pr.grid.t0_s - problem.grid.t0_s) > 1e-9:
-        # rejection at the very ends changed the grid: keep the robust solution
-        return (*solved(problem), 0)
+        return problem, 0
     pr = pr.with_vertical(x, problem.vertical)
     if calibration is not None:
         pr = apply_calibration(pr, calibration)
-    return (*solved(pr), n_rejected)
+    return pr, n_rejected
+
+
+def solve_inliers(problem: Problem, x, config: BackendConfig) -> tuple[Problem, BatchResult]:
+    """:func:`reject_outliers`' solve of :func:`inlier_problem`'s problem from ``x``, with
+    covariances; the problem laid out for the solution's clock offsets."""
+    config = resolve_noise(config, capture=False)
+    # free offsets: kept within the scanned range (clock.joint_solve)
+    res = (solve_batch_bounded(problem, x) if problem.n_clock
+           else solve_batch(problem, x, max_iterations=config.max_iterations))
+    return res.solution.problem_of(problem), res
 
 
 def _inlier_mask(problem: Problem, x, config: BackendConfig, calibration: Calibration | None) -> np.ndarray:
@@ -524,12 +539,19 @@ def _with_clocks(site: Site, measurements: DopplerMeasurements, problem: Problem
     (:func:`~dtrack.backend.clock.recheck_offsets`), and calibrated again when
     one moved.
 
+    ``problem`` may be handed over as a one-element list, which is emptied:
+    the caller then keeps no reference to it (nor, once the calibrated and
+    inlier problems replace it, to the arrays they share) through the final
+    solves.
+
     Returns
     -------
     problem, result, n_rejected : as :func:`reject_outliers`
     clock : ClockEstimate or None
     calibration : Calibration or None
     """
+    if isinstance(problem, list):
+        problem = problem.pop()
     est = calib = None
     if config.estimate_clock_offsets:
         problem, x, est = estimate_clock_offsets(site, measurements, problem, x)
@@ -543,7 +565,10 @@ def _with_clocks(site: Site, measurements: DopplerMeasurements, problem: Problem
             problem, x, calib = calibration_step(problem, x, config)
     else:
         problem, x, calib = calibration_step(problem, x, config)
-    problem, final, rejected = reject_outliers(site, measurements, problem, x, config, calib)
+    inliers, rejected = inlier_problem(site, measurements, problem, x, config, calib)
+    del problem  # (unless the inliers' problem is it) its arrays are not needed by the re-solve
+    problem, final = solve_inliers(inliers, x, config)
+    del inliers
     if est is not None:
         cov = final.clock_covariance if final.clock_covariance is not None else np.zeros((0, 0))
         est = clock_report(est, problem, cov)
@@ -672,15 +697,20 @@ def _smooth_online(site: Site, tracker: OnlineTracker, config: BackendConfig) ->
     t0 = time.perf_counter()
     online, _ = tracker.finish(smooth=False)
     tracker.release()  # its stepping state: the result holds what the smoothing needs
-    online = inflate_by_misfit(online, config)
+    online = replace(inflate_by_misfit(online, config))  # (its own: its problem is taken below)
     t_online = time.perf_counter()
     # the final smoothing models the vertical motion, as batch does
     problem = vertical_start(online.problem, lambda: online.x_online, config)
+    # the whole problem is not kept through the smoothing: the result gets the final one
+    online.problem = None
     smoothed = solve_batch(problem, online.x_online, max_iterations=config.max_iterations,
                            covariances=False)
     meas = DopplerMeasurements(problem.t_s, np.array(site.receiver_ids)[problem.receiver_index],
                                problem.doppler_hz)
-    problem, smoothed, rejected, clock, calib = _with_clocks(site, meas, problem, smoothed.solution.x, config)
+    handed, x = [problem], smoothed.solution.x
+    del problem, smoothed  # handed over: _with_clocks drops it once its successors are built
+    problem, smoothed, rejected, clock, calib = _with_clocks(site, meas, handed, x, config)
+    online.problem = problem
     t1 = time.perf_counter()
     test = chi_square_test(problem, smoothed.solution.cost, config.chi2_confidence)
     alive, followed, searched = final_hypotheses(problem, smoothed.solution, online.hypotheses,
