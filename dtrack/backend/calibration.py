@@ -394,7 +394,7 @@ def calibrate(problem: Problem, x, *, estimate_noise: bool, estimate_motion: boo
                 lev, b = row_leverages(pr, x)
             except np.linalg.LinAlgError:
                 break  # the data do not determine the track: keep the last values
-            err, _ = pr.doppler_residuals(x)
+            err = pr.doppler_residuals(x)[0]  # (not its Jacobian terms: 64 bytes a Doppler)
             red = np.clip(1.0 - lev, 0.0, 1.0)
             new_s, new_tau, new_q, new_sv = s_g.copy(), tau.copy(), q, sv
             # raw vertical variance per unit theta = sigma_vz^2 (zeros without one)
@@ -448,6 +448,9 @@ def calibrate(problem: Problem, x, *, estimate_noise: bool, estimate_motion: boo
                          abs(new_q / q - 1.0),
                          0.0 if sv is None or max(sv, new_sv) == 0 else abs(new_sv - sv) / max(sv, new_sv))
             s_g, tau, q, sv = new_s, new_tau, new_q, new_sv
+            # this round's per-row arrays (a few MB each on a long flight) are not
+            # kept through the next round's re-solve
+            del lev, b, err, red, unit, bm, rm, inl
             converged = bool(change < TOLERANCE)
             if converged:
                 break

@@ -301,7 +301,7 @@ def track_from_states(problem: Problem, x, covariance, hypotheses=(), best_index
     cov = covariance[:, :d, :d].copy()
     hpl = track_protection_levels(x[:, :d], cov, problem.grid.step_s, hypotheses, best_index)
     # a local misfit widens the protection level (the covariance stays the solver's)
-    err, _ = problem.doppler_residuals(x)
+    err = problem.doppler_residuals(x)[0]  # (not its Jacobian terms: 64 bytes a Doppler)
     f = long_run_variance_factors(problem.grid.t_s, problem.t_s, problem.receiver_index, err / problem.sigma_hz,
                                   problem.config.integrity_window_s, problem.config.integrity_block_s, centred=True)
     hpl = hpl * np.sqrt(f)
